@@ -1,0 +1,58 @@
+"""Times the default run of dqn.py (or dqn_polyak.py): CartPole-v1, 500k steps, CPU, one torch thread.
+
+    python benchmark/speed_classic.py                     # dqn.py, seeds 1 2 3
+    python benchmark/speed_classic.py --script dqn_polyak.py --seeds 1
+    python benchmark/speed_classic.py -- --env-id Acrobot-v1   # extra flags after --
+
+Prints, per seed, the wall time, the steps per second and the mean return of the last 20 training
+episodes (read back from the run's TensorBoard events), then the mean over seeds. Run it on an
+otherwise idle machine: the figures are wall-clock.
+"""
+import argparse
+import glob
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def last_returns(run_dir: str, n: int = 20) -> list[float]:
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    return [e.value for e in acc.Scalars("charts/episodic_return")][-n:]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--script", default="dqn.py")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("extra", nargs="*", help="flags passed on to the script (after --)")
+    opts = parser.parse_args()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    results = []
+    with tempfile.TemporaryDirectory() as work:
+        for seed in opts.seeds:
+            cmd = [sys.executable, os.path.join(ROOT, opts.script), "--seed", str(seed), "--no-cuda", *opts.extra]
+            start = time.perf_counter()
+            subprocess.run(cmd, cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - start
+            run_dir = max(glob.glob(os.path.join(work, "runs", "*")), key=os.path.getmtime)
+            acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+            acc.Reload()
+            steps = acc.Scalars("charts/SPS")[-1].step
+            returns = last_returns(run_dir)
+            results.append((wall, steps / wall, sum(returns) / len(returns)))
+            print(f"{opts.script} seed {seed}: {wall:6.1f} s wall, {steps / wall:6,.0f} SPS (incl. start-up), "
+                  f"mean return of the last 20 episodes {results[-1][2]:.2f}", flush=True)
+    n = len(results)
+    print(f"{opts.script} mean over {n} seeds: {sum(r[0] for r in results) / n:.1f} s, "
+          f"{sum(r[1] for r in results) / n:,.0f} SPS, last-20 return {sum(r[2] for r in results) / n:.2f}")
+
+
+if __name__ == "__main__":
+    main()

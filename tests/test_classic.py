@@ -1,0 +1,198 @@
+"""dqn.py and dqn_polyak.py: the parts (replay at episode ends, schedules, target update, input checks)
+and whole runs as a user makes them (smoke, save/eval, determinism)."""
+import importlib
+import os
+
+import numpy as np
+import pytest
+import torch
+import tyro
+from helpers import CountingEnv, run_dirs, run_script, scalars
+
+SCRIPTS = [s for s in ("dqn.py", "dqn_polyak.py") if os.path.exists(os.path.join(os.path.dirname(__file__), "..", s))]
+
+
+@pytest.fixture(params=SCRIPTS)
+def script(request):
+    return request.param
+
+
+def module(script):
+    return importlib.import_module(script[: -len(".py")])
+
+
+def parse(script, *flags):
+    mod = module(script)
+    return mod, tyro.cli(mod.Args, args=list(flags))
+
+
+# ---------------------------------------------------------------- replay buffer at episode boundaries
+@pytest.mark.parametrize("num_envs", [1, 3])
+@pytest.mark.parametrize("buffer_size", [1000, 37])  # everything kept; a small ring that wraps several times
+def test_replay_holds_exactly_the_real_transitions(script, num_envs, buffer_size, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    iterations = 60
+    mod, args = parse(script, "--env-id", "CountingEnv-v0", "--num-envs", str(num_envs), "--seed", "7",
+                      "--total-timesteps", str(iterations * num_envs), "--buffer-size", str(buffer_size),
+                      "--batch-size", "8", "--learning-starts", "100000", "--no-cuda")
+    buffer = mod.main(args)["replay_buffer"]
+    expected = CountingEnv.expected_transitions(7, num_envs, iterations)
+    # the test env must exercise both ends of an episode, on every sub-env
+    assert any(done == 1.0 for *_, done in expected) and any(nxt[2] == 5 and not done for _, _, nxt, done in expected)
+    kept = expected[-buffer_size:]
+    order = (np.arange(buffer.count) + (buffer.pos if buffer.count == buffer.size else 0)) % buffer.size
+    stored = [(tuple(buffer.obs[i].astype(int)), buffer.rewards[i], tuple(buffer.next_obs[i].astype(int)),
+               buffer.dones[i]) for i in order]
+    assert buffer.count == len(kept)
+    assert stored == kept  # same transitions, same order: none lost, none duplicated, none across an episode end
+    # and the two rules spelled out: a truncation keeps its real last observation and bootstraps
+    for obs, _, next_obs, done in stored:
+        assert next_obs[:2] == obs[:2] and next_obs[2] == obs[2] + 1
+        length = CountingEnv.LENGTHS[(next_obs[1] + next_obs[0]) % 5]
+        assert done == float(next_obs[2] == length)
+
+
+def test_replay_sample_shapes_and_range(script):
+    mod = module(script)
+    buffer = mod.ReplayBuffer(10, (2,), torch.device("cpu"))
+    for i in range(14):  # wraps: holds i = 4..13
+        buffer.add(np.full((1, 2), i, np.float32), np.array([i % 2]), np.array([i], np.float32),
+                   np.full((1, 2), i + 1, np.float32), np.array([0.0], np.float32))
+    obs, actions, rewards, next_obs, dones = buffer.sample(500, np.random.default_rng(0))
+    assert obs.shape == (500, 2) and actions.dtype == torch.int64 and rewards.shape == (500,)
+    assert set(rewards.tolist()) == set(range(4, 14))
+    assert torch.equal(next_obs[:, 0], obs[:, 0] + 1) and torch.equal(rewards, obs[:, 0])
+
+
+# ---------------------------------------------------------------- schedules and updates
+def test_linear_schedule(script):
+    schedule = module(script).linear_schedule
+    assert [schedule(1.0, 0.05, 100, t) for t in (0, 50, 100, 200)] == pytest.approx([1.0, 0.525, 0.05, 0.05])
+
+
+@pytest.mark.parametrize("num_envs", [1, 3, 4, 16])
+def test_frequencies_count_environment_steps(script, num_envs):
+    crossings = module(script).crossings
+    iterations = 1000
+    steps = range(num_envs, iterations * num_envs + 1, num_envs)
+    assert sum(crossings(s, num_envs, 10) for s in steps) == iterations * num_envs // 10
+    assert sum(crossings(s, num_envs, 500) for s in steps) == iterations * num_envs // 500
+
+
+@pytest.mark.parametrize("tau", [1.0, 0.0, 0.3])
+def test_update_target_is_the_polyak_formula(script, tau):
+    update_target = module(script).update_target
+    torch.manual_seed(0)
+    make = lambda: torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 2))
+    online, target = make(), make()
+    online(torch.randn(8, 3))  # gives batch norm's running statistics (buffers) values of their own
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    update_target(target, online, tau)
+    for name, value in target.state_dict().items():
+        if name.endswith("num_batches_tracked"):
+            assert value == online.state_dict()[name]
+        elif tau == 1.0:
+            assert torch.equal(value, online.state_dict()[name])  # bit-exact copy
+        else:
+            assert torch.allclose(value, tau * online.state_dict()[name] + (1 - tau) * before[name])
+
+
+# ---------------------------------------------------------------- bad input: one sentence, no traceback
+BAD_INPUTS = [
+    (["--env-id", "CartPol-v1"], "unknown environment id 'CartPol-v1'"),
+    (["--env-id", "Pendulum-v1"], "DQN needs discrete actions"),
+    (["--env-id", "ALE/Breakout-v5"], "use dqn_atari.py"),
+    (["--batch-size", "256", "--buffer-size", "100", "--learning-starts", "300"], "must not exceed --buffer-size"),
+    (["--learning-starts", "10"], "--learning-starts (10) must be at least --batch-size (128)"),
+    (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
+    (["--exploration-fraction", "1.5"], "--exploration-fraction must be in (0, 1]"),
+    (["--gamma", "1.01"], "--gamma must be in [0, 1]"),
+    (["--total-timesteps", "0"], "--total-timesteps must be a positive integer"),
+    (["--num-envs", "-2"], "--num-envs must be a positive integer"),
+    (["--buffer-size", "0"], "--buffer-size must be a positive integer"),
+    (["--train-frequency", "0"], "--train-frequency must be a positive integer"),
+    (["--learning-rate", "-1"], "--learning-rate must be positive"),
+    (["--hidden-sizes", "64", "0"], "--hidden-sizes must be one or more positive integers"),
+    (["--tau", "0"], "--tau must be in (0, 1]"),
+    (["--eval-only"], "--eval-only needs --model-path"),
+    (["--eval-only", "--model-path", "nope.pt"], "--model-path nope.pt does not exist"),
+]
+
+
+@pytest.mark.parametrize("flags,message", BAD_INPUTS, ids=[" ".join(f) for f, _ in BAD_INPUTS])
+def test_bad_input_is_one_clear_sentence(script, flags, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    mod, args = parse(script, *flags)
+    with pytest.raises(SystemExit) as exit_info:
+        mod.main(args)
+    text = str(exit_info.value.code)
+    assert text.startswith(f"{script}: error: ") and message in text and "\n" not in text
+    assert not os.path.exists(tmp_path / "runs")  # refused before anything was made
+
+
+def test_bad_model_files_are_refused(script, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "garbage.pt").write_bytes(b"not a torch file at all")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    torch.save({"script": "dqn_atari.py", "network": "nature_cnn", "args": {}, "q_network": {}}, tmp_path / "atari.pt")
+    mod = module(script)
+    for name, message in [("garbage.pt", "not a readable model file"), ("other.pt", f"not a model saved by {script}"),
+                          ("atari.pt", "saved by dqn_atari.py")]:
+        with pytest.raises(SystemExit) as exit_info:
+            mod.main(tyro.cli(mod.Args, args=["--eval-only", "--model-path", name]))
+        assert message in str(exit_info.value.code)
+
+
+def test_bad_input_from_the_shell_exits_non_zero_without_traceback(script, tmp_path):
+    proc = run_script(script, "--env-id", "Pendulum-v1", cwd=tmp_path, check=False)
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == (f"{script}: error: Pendulum-v1 has a Box action space; DQN needs discrete actions "
+                                   "(pick an environment with a Discrete action space).")
+
+
+# ---------------------------------------------------------------- whole runs
+SHORT = ["--total-timesteps", "600", "--learning-starts", "200", "--batch-size", "32", "--train-frequency", "2",
+         "--target-network-frequency", "100"]
+
+
+@pytest.mark.parametrize("num_envs", [1, 4])
+def test_smoke_run_logs_cleanrl_tags(script, num_envs, tmp_path):
+    proc = run_script(script, *SHORT, "--num-envs", str(num_envs), "--exp-name", "smoke", cwd=tmp_path)
+    (run_dir,) = run_dirs(tmp_path)
+    assert os.path.basename(run_dir).startswith("CartPole-v1__smoke__1__")
+    logged = scalars(run_dir)
+    for tag in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/epsilon",
+                "losses/td_loss", "losses/q_values"):
+        assert logged[tag] and all(np.isfinite(v) for _, v in logged[tag]), tag
+    assert [s for s, _ in logged["charts/SPS"]] == list(range(100, 601, 100))
+    assert logged["losses/td_loss"][0][0] == 300  # the first log after learning starts at 200
+    # CartPole gives reward 1 per step, so an episode's return is its length
+    assert [v for _, v in logged["charts/episodic_return"]] == [v for _, v in logged["charts/episodic_length"]]
+    assert "step 600/600 100.0%" in proc.stdout
+
+
+def test_save_model_then_eval_only(script, tmp_path):
+    run_script(script, *SHORT, "--save-model", "--eval-episodes", "3", "--exp-name", "saved", cwd=tmp_path)
+    (run_dir,) = run_dirs(tmp_path)
+    model_path = os.path.join(run_dir, "saved.pt")
+    saved = torch.load(model_path, weights_only=True)
+    assert saved["script"] == script and saved["args"]["env_id"] == "CartPole-v1"
+    evals = scalars(run_dir)["eval/episodic_return"]
+    assert [s for s, _ in evals] == [0, 1, 2] and all(v >= 8 for _, v in evals)  # no CartPole episode is shorter
+    proc = run_script(script, "--eval-only", "--model-path", model_path, "--eval-episodes", "2", "--capture-video",
+                      cwd=tmp_path)
+    assert "mean return" in proc.stdout
+    videos = [os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "videos") for f in fs]
+    assert videos and all(f.endswith(".mp4") and os.path.getsize(f) > 1000 for f in videos)
+
+
+def test_same_seed_same_run(script, tmp_path):
+    flags = [*SHORT, "--total-timesteps", "1500", "--seed", "5"]
+    for name in ("a", "b"):
+        os.makedirs(tmp_path / name)
+        run_script(script, *flags, cwd=tmp_path / name)
+    (a,), (b,) = run_dirs(tmp_path / "a"), run_dirs(tmp_path / "b")
+    a, b = scalars(a), scalars(b)
+    for tag in ("charts/episodic_return", "losses/td_loss", "losses/q_values"):
+        assert a[tag] == b[tag], tag
+    assert len(a["losses/td_loss"]) == 13
