@@ -117,7 +117,7 @@ def check_args(args: Args):
 def check_env(env_id: str, capture_video: bool):
     """Make the environment once to see that DQN on an MLP can run it; returns its spaces."""
     try:
-        env = gym.make(env_id, render_mode="rgb_array" if capture_video else None)
+        env = gym.make(env_id, **({"render_mode": "rgb_array"} if capture_video else {}))
         if capture_video:
             env.reset(seed=0)
             env.render()
@@ -161,9 +161,9 @@ def load_model(path: str) -> dict:
 class VideoRecorder(gym.Wrapper):
     """Writes episodes 0, 1, 8, 27, ..., 1000, 2000, ... as MP4 files with OpenCV (no moviepy needed)."""
 
-    def __init__(self, env, folder: str, fps: int = 30):
+    def __init__(self, env, folder: str):
         super().__init__(env)
-        self.folder, self.fps, self.episode, self.writer = folder, fps, -1, None
+        self.folder, self.fps, self.episode, self.writer = folder, env.metadata.get("render_fps") or 30, -1, None
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -341,7 +341,7 @@ class Logger:
             self.writer.file_writer.add_summary(summary)
         self.total, self.tty = args.total_timesteps, sys.stdout.isatty()
         self.start_time = self.last_print = time.time()
-        self.next_report = 0.1
+        self.next_report, self.last_step = 0.1, 0
         self.recent_returns = deque(maxlen=20)
 
     def episodes(self, infos, global_step: int):
@@ -366,8 +366,9 @@ class Logger:
                 return
         elif global_step < self.next_report * self.total and not final:  # a plain line every 10% otherwise
             return
-        self.next_report = global_step / self.total + 0.1
-        self.last_print = now
+        if final and global_step == self.last_step and not self.tty:
+            return
+        self.next_report, self.last_print, self.last_step = global_step / self.total + 0.1, now, global_step
         mean = f"{np.mean(self.recent_returns):9.2f}" if self.recent_returns else "        -"
         eta = (self.total - global_step) / max(sps, 1e-9)
         line = (f"step {global_step:>{len(f'{self.total:,}')},}/{self.total:,} {100 * global_step / self.total:5.1f}%"

@@ -5,20 +5,22 @@
     python benchmark/speed_classic.py -- --env-id Acrobot-v1   # extra flags after --
 
 Prints, per seed, the wall time, the steps per second and the mean return of the last 20 training
-episodes (read back from the run's TensorBoard events), then the mean over seeds. Run it on an
-otherwise idle machine: the figures are wall-clock.
+episodes (read back from the run's TensorBoard events), then the mean over seeds. The runs are kept
+under benchmark/results/work/speed_classic/ (git ignores it). Run it on an otherwise idle machine:
+the figures are wall-clock.
 """
 import argparse
 import glob
 import os
 import subprocess
 import sys
-import tempfile
 import time
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Measured on this project's 2-core machine with one thread (shared/REFERENCE.md): CartPole-v1 defaults, 500k steps
+REFERENCE = {"CleanRL dqn.py": (209, 2444), "Stable-Baselines3 DQN": (337, 1484)}
 
 
 def last_returns(run_dir: str, n: int = 20) -> list[float]:
@@ -35,23 +37,28 @@ def main():
     opts = parser.parse_args()
     env = dict(os.environ, OMP_NUM_THREADS="1")
     results = []
-    with tempfile.TemporaryDirectory() as work:
-        for seed in opts.seeds:
-            cmd = [sys.executable, os.path.join(ROOT, opts.script), "--seed", str(seed), "--no-cuda", *opts.extra]
-            start = time.perf_counter()
-            subprocess.run(cmd, cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)
-            wall = time.perf_counter() - start
-            run_dir = max(glob.glob(os.path.join(work, "runs", "*")), key=os.path.getmtime)
-            acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-            acc.Reload()
-            steps = acc.Scalars("charts/SPS")[-1].step
-            returns = last_returns(run_dir)
-            results.append((wall, steps / wall, sum(returns) / len(returns)))
-            print(f"{opts.script} seed {seed}: {wall:6.1f} s wall, {steps / wall:6,.0f} SPS (incl. start-up), "
-                  f"mean return of the last 20 episodes {results[-1][2]:.2f}", flush=True)
+    work = os.path.join(ROOT, "benchmark", "results", "work", "speed_classic")
+    os.makedirs(work, exist_ok=True)
+    for seed in opts.seeds:
+        cmd = [sys.executable, os.path.join(ROOT, opts.script), "--seed", str(seed), "--no-cuda", *opts.extra]
+        start = time.perf_counter()
+        subprocess.run(cmd, cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - start
+        run_dir = max(glob.glob(os.path.join(work, "runs", "*")), key=os.path.getmtime)  # the newest: this run
+        acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+        acc.Reload()
+        steps = acc.Scalars("charts/SPS")[-1].step
+        returns = last_returns(run_dir)
+        results.append((wall, steps / wall, sum(returns) / len(returns)))
+        print(f"{opts.script} seed {seed}: {wall:6.1f} s wall, {steps / wall:6,.0f} SPS (incl. start-up), "
+              f"mean return of the last 20 episodes {results[-1][2]:.2f}", flush=True)
     n = len(results)
     print(f"{opts.script} mean over {n} seeds: {sum(r[0] for r in results) / n:.1f} s, "
           f"{sum(r[1] for r in results) / n:,.0f} SPS, last-20 return {sum(r[2] for r in results) / n:.2f}")
+    if not opts.extra:
+        for name, (wall, sps) in REFERENCE.items():
+            print(f"reference, {name} (same run, same machine): {wall} s, {sps:,} SPS "
+                  f"-> {opts.script} is {wall / (sum(r[0] for r in results) / n):.2f}x faster")
 
 
 if __name__ == "__main__":

@@ -151,13 +151,15 @@ def test_bad_input_from_the_shell_exits_non_zero_without_traceback(script, tmp_p
 
 
 # ---------------------------------------------------------------- whole runs
-SHORT = ["--total-timesteps", "600", "--learning-starts", "200", "--batch-size", "32", "--train-frequency", "2",
-         "--target-network-frequency", "100"]
+def short(script):
+    """A few hundred steps, learning included (dqn_polyak.py has no target-network frequency)."""
+    flags = ["--total-timesteps", "600", "--learning-starts", "200", "--batch-size", "32", "--train-frequency", "2"]
+    return flags + (["--target-network-frequency", "100"] if script == "dqn.py" else [])
 
 
 @pytest.mark.parametrize("num_envs", [1, 4])
 def test_smoke_run_logs_cleanrl_tags(script, num_envs, tmp_path):
-    proc = run_script(script, *SHORT, "--num-envs", str(num_envs), "--exp-name", "smoke", cwd=tmp_path)
+    proc = run_script(script, *short(script), "--num-envs", str(num_envs), "--exp-name", "smoke", cwd=tmp_path)
     (run_dir,) = run_dirs(tmp_path)
     assert os.path.basename(run_dir).startswith("CartPole-v1__smoke__1__")
     logged = scalars(run_dir)
@@ -172,7 +174,7 @@ def test_smoke_run_logs_cleanrl_tags(script, num_envs, tmp_path):
 
 
 def test_save_model_then_eval_only(script, tmp_path):
-    run_script(script, *SHORT, "--save-model", "--eval-episodes", "3", "--exp-name", "saved", cwd=tmp_path)
+    run_script(script, *short(script), "--save-model", "--eval-episodes", "3", "--exp-name", "saved", cwd=tmp_path)
     (run_dir,) = run_dirs(tmp_path)
     model_path = os.path.join(run_dir, "saved.pt")
     saved = torch.load(model_path, weights_only=True)
@@ -187,7 +189,7 @@ def test_save_model_then_eval_only(script, tmp_path):
 
 
 def test_same_seed_same_run(script, tmp_path):
-    flags = [*SHORT, "--total-timesteps", "1500", "--seed", "5"]
+    flags = [*short(script), "--total-timesteps", "1500", "--seed", "5"]
     for name in ("a", "b"):
         os.makedirs(tmp_path / name)
         run_script(script, *flags, cwd=tmp_path / name)
