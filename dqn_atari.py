@@ -39,7 +39,7 @@ class Args:
     torch_threads: int = 0
     """CPU threads for torch (0 keeps torch's default, one per core: fastest for this network)"""
     bf16: bool = False
-    """if toggled, forward passes run under bfloat16 autocast (weights and optimizer stay fp32)"""
+    """if toggled, the gradient steps compute in bfloat16 (autocast; weights and Adam stay fp32): ~2x on a CPU with AVX-512 BF16"""
     capture_video: bool = False
     """if toggled, records videos of the first environment's episodes to `videos/{run}/`"""
     save_model: bool = False
@@ -265,9 +265,8 @@ def make_envs(args: Args, run_name: str, num_envs: int, capture_video: bool):
 class QNetwork(nn.Module):
     """The Nature DQN: three convolutions and a 512-unit layer over a stack of 84x84 frames."""
 
-    def __init__(self, n_actions: int, bf16: bool = False):
+    def __init__(self, n_actions: int):
         super().__init__()
-        self.bf16 = bf16  # bfloat16 autocast for the convolutions and layers; weights stay fp32
         self.network = nn.Sequential(
             nn.Conv2d(STACK, 32, 8, stride=4), nn.ReLU(),
             nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
@@ -278,9 +277,9 @@ class QNetwork(nn.Module):
         )
 
     def forward(self, x):
-        x = x / 255.0  # uint8 frames in, scaled here so the replay memory keeps them as bytes
-        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            return self.network(x).float()
+        # uint8 frames in, scaled here so the replay memory keeps them as bytes; channels-last is the layout
+        # oneDNN's and cuDNN's fastest convolutions use (the network is made channels-last too)
+        return self.network((x / 255.0).contiguous(memory_format=torch.channels_last))
 
     def greedy_actions(self, obs: np.ndarray) -> np.ndarray:
         """argmax_a Q(obs, a) for the acting step, as numpy actions for the environments."""
@@ -361,11 +360,12 @@ def select_actions(q_network, obs, epsilon: float, n_actions: int, rng: np.rando
     return actions
 
 
-def td_update(q_network, target_network, optimizer, batch, gamma: float):
+def td_update(q_network, target_network, optimizer, batch, gamma: float, bf16: bool):
     obs, actions, rewards, next_obs, dones = batch
-    with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ⁻
-        td_target = rewards + gamma * target_network(next_obs).max(dim=1).values * (1 - dones)
-    q_values = q_network(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
+    with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=bf16):  # bf16 math, fp32 weights and Adam
+        with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ⁻
+            td_target = rewards + gamma * target_network(next_obs).float().max(dim=1).values * (1 - dones)
+        q_values = q_network(obs).float().gather(1, actions.unsqueeze(1)).squeeze(1)
     loss = F.mse_loss(q_values, td_target)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -471,7 +471,7 @@ def main(args: Args):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)  # exploration and minibatch sampling
 
-    q_network = QNetwork(act_space.n, args.bf16).to(device)
+    q_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     if saved is not None:
         q_network.load_state_dict(saved["q_network"])
         returns = evaluate(q_network, args, run_name, args.end_e)
@@ -483,7 +483,7 @@ def main(args: Args):
     print(f"{SCRIPT}: run {run_name} on {device}; logs in runs/{run_name} (tensorboard --logdir runs)")
     envs = make_envs(args, run_name, args.num_envs, args.capture_video)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=device.type in ("cpu", "cuda"))
-    target_network = QNetwork(act_space.n, args.bf16).to(device)
+    target_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, args.num_envs, device)
 
@@ -509,7 +509,7 @@ def main(args: Args):
         if global_step > args.learning_starts:
             for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
                 loss, q_values = td_update(q_network, target_network, optimizer,
-                                           replay_buffer.sample(args.batch_size, rng), args.gamma)
+                                           replay_buffer.sample(args.batch_size, rng), args.gamma, args.bf16)
             if crossings(global_step, args.num_envs, args.target_network_frequency):
                 update_target(target_network, q_network, args.tau)
         if crossings(global_step, args.num_envs, 100):
