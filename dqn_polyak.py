@@ -6,6 +6,7 @@
 # Run `python dqn_polyak.py --help` for the flags; README.md explains the algorithm and the logs.
 import os
 import random
+import signal
 import sys
 import time
 from collections import deque
@@ -46,7 +47,13 @@ class Args:
     eval_only: bool = False
     """if toggled, trains nothing: evaluates the model at `--model-path`"""
     model_path: str = ""
-    """a model saved by `--save-model`, for `--eval-only`"""
+    """a model saved by `--save-model` (or a checkpoint), for `--eval-only`"""
+    checkpoint_frequency: int = 50000
+    """the environment steps between checkpoints to `runs/{run}/checkpoint.pt`, also written at the end (0: none)"""
+    checkpoint_buffer: bool = True
+    """if toggled, checkpoints hold the replay memory too, so a resumed run does not restart with an empty one"""
+    resume: str = ""
+    """a checkpoint, or its run directory, to continue: same run directory, counters, schedule and logs"""
 
     # Algorithm specific arguments
     env_id: str = "CartPole-v1"
@@ -85,6 +92,8 @@ def fail(message: str):
 
 
 def check_args(args: Args):
+    if args.checkpoint_frequency < 0:
+        fail(f"--checkpoint-frequency must be 0 (no checkpoints) or more, got {args.checkpoint_frequency}.")
     positive = ["total_timesteps", "num_envs", "buffer_size", "batch_size", "train_frequency", "eval_episodes"]
     for name in positive:
         if getattr(args, name) <= 0:
@@ -154,6 +163,69 @@ def load_model(path: str) -> dict:
         fail(f"--model-path {path} holds a '{saved['network']}' network, saved by {saved.get('script')}; "
              f"evaluate it with that script.")
     return saved
+
+
+# Flags a resumed run may change; every other flag is the algorithm or a shape, fixed by the checkpoint.
+FREE_FLAGS = {"total_timesteps", "cuda", "torch_threads", "capture_video", "save_model", "eval_episodes", "eval_only",
+              "model_path", "checkpoint_frequency", "checkpoint_buffer", "resume", "torch_deterministic"}
+
+
+def load_checkpoint(path: str) -> dict:
+    path = os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+    if not os.path.isfile(path):
+        fail(f"--resume {path} does not exist (checkpoints are written to runs/RUN/checkpoint.pt).")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:
+        fail(f"--resume {path} is not a readable checkpoint (truncated or corrupted); "
+             "an interrupted write never replaces the previous checkpoint, so look for another run's.")
+    if not isinstance(checkpoint, dict) or "global_step" not in checkpoint or "script" not in checkpoint:
+        fail(f"--resume {path} is not a checkpoint ({SCRIPT} writes them with --checkpoint-frequency).")
+    if checkpoint["script"] != SCRIPT:
+        fail(f"--resume {path} is a checkpoint of {checkpoint['script']}: resume it with that script.")
+    return checkpoint
+
+
+def resume_args(args: Args, saved: dict, global_step: int) -> Args:
+    """The checkpoint's flags, with the ones a resume may change taken from the command line."""
+    default = Args()
+    for name, value in saved.items():
+        value = tuple(value) if isinstance(value, list) else value
+        if name not in FREE_FLAGS and getattr(args, name) not in (getattr(default, name), value):
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} differs from the checkpoint's {value}: "
+                 f"a resumed run keeps its algorithm and shapes (leave the flag out).")
+        if name not in FREE_FLAGS or name == "total_timesteps" and args.total_timesteps == default.total_timesteps:
+            setattr(args, name, value)
+    if args.total_timesteps < global_step:
+        fail(f"--total-timesteps {args.total_timesteps} is below the checkpoint's step {global_step}: "
+             "it may only be raised, to extend the run.")
+    return args
+
+
+def save_checkpoint(path: str, state: dict):
+    """Written to a temporary file, synced, then renamed over the old one: a crash at any instant leaves
+    either the previous checkpoint or the new one, never half of one."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Interrupt:
+    """Ctrl-C or SIGTERM: finish the current step, checkpoint and exit; a second Ctrl-C exits at once."""
+
+    def __init__(self):
+        self.signum = 0
+        signal.signal(signal.SIGINT, self.handle)
+        signal.signal(signal.SIGTERM, self.handle)
+
+    def handle(self, signum, frame):
+        if self.signum:
+            os._exit(128 + signum)
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)", flush=True)
 
 
 # ---------------------------------------------------------------- environment
@@ -271,6 +343,16 @@ class ReplayBuffer:
         self.pos = (self.pos + n) % self.size
         self.count = min(self.count + n, self.size)
 
+    def state_dict(self) -> dict:
+        """The arrays as tensors sharing their memory (torch.save writes them without a copy)."""
+        arrays = dict(obs=self.obs, next_obs=self.next_obs, actions=self.actions, rewards=self.rewards, dones=self.dones)
+        return dict(pos=self.pos, count=self.count, **{k: torch.from_numpy(v) for k, v in arrays.items()})
+
+    def load_state_dict(self, state: dict):
+        self.pos, self.count = state["pos"], state["count"]
+        for name in ("obs", "next_obs", "actions", "rewards", "dones"):
+            np.copyto(getattr(self, name), state[name].numpy())
+
     def sample(self, batch_size: int, rng: np.random.Generator):
         idx = rng.integers(0, self.count, size=batch_size)
         arrays = (self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.dones[idx])
@@ -331,17 +413,18 @@ def evaluate(q_network, args: Args, run_name: str, epsilon: float) -> list[float
 class Logger:
     """TensorBoard scalars with CleanRL's tags, plus one progress line on the console."""
 
-    def __init__(self, args: Args, run_name: str):
-        self.writer = SummaryWriter(f"runs/{run_name}")
+    def __init__(self, args: Args, run_name: str, start_step: int = 0, recent_returns=()):
+        # a resumed run drops what the old run logged after its checkpoint: one continuous step axis
+        self.writer = SummaryWriter(f"runs/{run_name}", purge_step=start_step + 1 if start_step else None)
         table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
         self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
         hp = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(args).items()}
         for summary in hparams(hp, {"charts/episodic_return": float("nan"), "eval/episodic_return": float("nan")}):
             self.writer.file_writer.add_summary(summary)
-        self.total, self.tty = args.total_timesteps, sys.stdout.isatty()
+        self.total, self.tty, self.start_step = args.total_timesteps, sys.stdout.isatty(), start_step
         self.start_time = self.last_print = time.time()
-        self.next_report, self.last_step = 0.1, 0
-        self.recent_returns = deque(maxlen=20)
+        self.next_report, self.last_step = start_step / self.total + 0.1, start_step
+        self.recent_returns = deque(recent_returns, maxlen=20)
 
     def episodes(self, infos, global_step: int):
         for r, length in zip(infos["episode"]["r"][infos["_episode"]], infos["episode"]["l"][infos["_episode"]]):
@@ -349,8 +432,11 @@ class Logger:
             self.writer.add_scalar("charts/episodic_length", length, global_step)
             self.recent_returns.append(float(r))
 
+    def sps(self, global_step: int) -> float:
+        return (global_step - self.start_step) / (time.time() - self.start_time)
+
     def step(self, global_step: int, epsilon: float, loss, q_values):
-        sps = global_step / (time.time() - self.start_time)
+        sps = self.sps(global_step)
         self.writer.add_scalar("charts/SPS", sps, global_step)
         self.writer.add_scalar("charts/epsilon", epsilon, global_step)
         if loss is not None:
@@ -378,14 +464,32 @@ class Logger:
         self.writer.close()
 
 
+def restore(checkpoint: dict, q_network, target_network, optimizer, replay_buffer, rng) -> list[float]:
+    """Puts a checkpoint's weights, optimizer, memory and random states back; returns its recent returns."""
+    q_network.load_state_dict(checkpoint["q_network"])
+    target_network.load_state_dict(checkpoint["target_network"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    if checkpoint["replay_buffer"] is not None:
+        replay_buffer.load_state_dict(checkpoint["replay_buffer"])
+    rng.bit_generator.state = checkpoint["rng"]
+    random.setstate(checkpoint["python_rng"])
+    torch.set_rng_state(checkpoint["torch_rng"])
+    if checkpoint["cuda_rng"]:
+        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
+    return checkpoint["recent_returns"]
+
+
 # ---------------------------------------------------------------- main
 def main(args: Args):
     check_args(args)
+    checkpoint = load_checkpoint(args.resume) if args.resume and not args.eval_only else None
+    if checkpoint is not None:
+        args = resume_args(args, checkpoint["args"], checkpoint["global_step"])
     saved = load_model(args.model_path) if args.eval_only else None
     if saved is not None:  # evaluate on the environment and network the model was trained with
         args.env_id, args.hidden_sizes = saved["args"]["env_id"], tuple(saved["args"]["hidden_sizes"])
     obs_space, act_space = check_env(args.env_id, args.capture_video)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -404,21 +508,42 @@ def main(args: Args):
               f"over {len(returns)} episodes: {[round(r, 2) for r in returns]}")
         return dict(q_network=q_network, eval_returns=returns)
 
-    logger = Logger(args, run_name)
-    print(f"{SCRIPT}: run {run_name} on {device}; logs in runs/{run_name} (tensorboard --logdir runs)")
     envs = make_envs(args, run_name, args.num_envs, args.capture_video)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=device.type in ("cpu", "cuda"))
     target_network = QNetwork(obs_space.shape[0], act_space.n, args.hidden_sizes).to(device)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, obs_space.shape, device)
+    # the ε schedule keeps the run's first length when a resume extends it
+    exploration_steps = args.exploration_fraction * args.total_timesteps
+    global_step, recent_returns = 0, ()
+    if checkpoint is not None:
+        global_step, exploration_steps = checkpoint["global_step"], checkpoint["exploration_steps"]
+        recent_returns = restore(checkpoint, q_network, target_network, optimizer, replay_buffer, rng)
+    checkpoint = None  # let the memory-mapped file go
 
-    obs, _ = envs.reset(seed=args.seed)
+    logger = Logger(args, run_name, global_step, recent_returns)
+    print(f"{SCRIPT}: run {run_name} on {device}{f', resumed at step {global_step:,}' if global_step else ''}; "
+          f"logs in runs/{run_name} (tensorboard --logdir runs)")
+    interrupt = Interrupt()
+
+    def write_checkpoint():
+        state = dict(script=SCRIPT, network=NETWORK, args=asdict(args), run_name=run_name, global_step=global_step,
+                     exploration_steps=exploration_steps, q_network=q_network.state_dict(),
+                     target_network=target_network.state_dict(), optimizer=optimizer.state_dict(),
+                     recent_returns=list(logger.recent_returns), rng=rng.bit_generator.state,
+                     python_rng=random.getstate(), torch_rng=torch.get_rng_state(),
+                     cuda_rng=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+                     replay_buffer=replay_buffer.state_dict() if args.checkpoint_buffer else None)
+        save_checkpoint(f"runs/{run_name}/checkpoint.pt", state)
+
+    # New episodes on a resume (an env's state is not checkpointed), seeded apart from the first ones.
+    obs, _ = envs.reset(seed=args.seed + global_step)
     autoreset = np.zeros(args.num_envs, dtype=bool)  # which sub-envs reset on this step instead of acting
     loss = q_values = None
     num_iterations = -(-args.total_timesteps // args.num_envs)
-    for iteration in range(1, num_iterations + 1):
+    for iteration in range(global_step // args.num_envs + 1, num_iterations + 1):
         global_step = iteration * args.num_envs
-        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step)
+        epsilon = linear_schedule(args.start_e, args.end_e, exploration_steps, global_step)
         actions = select_actions(q_network, obs, epsilon, act_space.n, rng)
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
         # A sub-env that ended last step was reset by this one (final obs -> reset obs): not a transition.
@@ -437,8 +562,19 @@ def main(args: Args):
                 update_target(target_network, q_network, args.tau)  # a small step after every gradient step
         if crossings(global_step, args.num_envs, 100):
             logger.step(global_step, epsilon, loss, q_values)
-    logger.progress(global_step, global_step / (time.time() - logger.start_time), final=True)
+        if args.checkpoint_frequency and crossings(global_step, args.num_envs, args.checkpoint_frequency):
+            write_checkpoint()
+        if interrupt.signum:
+            break
+    if args.checkpoint_frequency or interrupt.signum:
+        write_checkpoint()
+    logger.progress(global_step, logger.sps(global_step), final=True)
     envs.close()
+    if interrupt.signum:
+        logger.close()
+        print(f"checkpoint written at step {global_step:,}; resume with: "
+              f"python {SCRIPT} --resume runs/{run_name}/checkpoint.pt", flush=True)
+        raise SystemExit(128 + interrupt.signum)
 
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.pt"
@@ -451,7 +587,8 @@ def main(args: Args):
         print(f"eval: mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} over {len(returns)} episodes")
     logger.close()
     # what was trained, for tests and notebooks that call main() directly
-    return dict(q_network=q_network, target_network=target_network, replay_buffer=replay_buffer, run_name=run_name)
+    return dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer,
+                run_name=run_name)
 
 
 if __name__ == "__main__":

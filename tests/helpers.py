@@ -82,3 +82,30 @@ class CountingEnv(gym.Env):
 
 
 gym.register("CountingEnv-v0", entry_point=CountingEnv, max_episode_steps=CountingEnv.MAX_STEPS)
+
+
+class FixedEpisodeEnv(gym.Env):
+    """Every episode the same: 9 steps, observation (t / 9, 1 - t / 9), reward 1 for action 1, else 0.
+
+    With one env, a reset step follows each episode, so step 10·k ends on a fresh episode's first
+    observation, exactly what a resumed run starts from: such a checkpoint loses nothing of the env.
+    """
+
+    LENGTH = 9
+    observation_space = gym.spaces.Box(0, 1, (2,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(), float(action), self.t >= self.LENGTH, False, {}
+
+    def _obs(self):
+        return np.array([self.t / self.LENGTH, 1 - self.t / self.LENGTH], dtype=np.float32)
+
+
+gym.register("FixedEpisodeEnv-v0", entry_point=FixedEpisodeEnv)

@@ -1,0 +1,177 @@
+"""Long runs survive: periodic atomic checkpoints, resume, Ctrl-C/SIGTERM, bad checkpoints; all three scripts."""
+import importlib
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+import tyro
+from helpers import ROOT, run_dirs, run_script, scalars
+
+CLASSIC = ["--total-timesteps", "3000", "--learning-starts", "500", "--batch-size", "32", "--train-frequency", "4",
+           "--buffer-size", "5000"]
+ATARI = ["--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "1000", "--train-frequency", "4",
+         "--target-network-frequency", "100", "--checkpoint-buffer"]
+FLAGS = {"dqn.py": CLASSIC, "dqn_polyak.py": CLASSIC, "dqn_atari.py": ATARI}
+SCRIPTS = [s for s in FLAGS if os.path.exists(os.path.join(ROOT, s))]
+
+
+def flags(script, total=None, every=None):
+    out = list(FLAGS[script])
+    total = total or int(out[1])
+    out[1] = str(total)
+    return out + ["--checkpoint-frequency", str(every or total // 3)]
+
+
+def module(script):
+    return importlib.import_module(script[:-3])
+
+
+def same_state(a, b):
+    """Two state dicts (nested: an optimizer's too) equal bit for bit."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_killed_run_resumes_with_one_continuous_step_axis(script, tmp_path):
+    total = 20000 if script != "dqn_atari.py" else 1500  # long enough to be killed midway
+    cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags(script, total=total, every=total // 10)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (checkpoints := list(tmp_path.glob("runs/*/checkpoint.pt"))) and time.time() < deadline:
+        time.sleep(0.05)
+    assert checkpoints and proc.poll() is None, "no checkpoint before the run ended"
+    time.sleep(random.uniform(0, 1.5))  # anywhere after the first checkpoint, a write in progress included
+    proc.kill()
+    proc.wait()
+    (run_dir,) = run_dirs(tmp_path)
+    step = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True, mmap=True)["global_step"]
+    assert 0 < step < total
+    proc = run_script(script, "--resume", run_dir, cwd=tmp_path)
+    assert f"resumed at step {step:,}" in proc.stdout
+    assert run_dirs(tmp_path) == [run_dir]  # the same run directory, no new one
+    logged = scalars(run_dir)
+    assert [s for s, _ in logged["charts/SPS"]] == list(range(100, total + 1, 100))  # each step once, none missing
+    learning_starts = int(FLAGS[script][3])
+    assert [s for s, _ in logged["losses/td_loss"]] == list(range(learning_starts + 100, total + 1, 100))
+    assert not list(tmp_path.glob("runs/*/*.tmp"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_resume_restores_weights_optimizer_and_memory_bit_for_bit(script, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    mod = module(script)
+    mod.main(tyro.cli(mod.Args, args=[*flags(script), "--no-cuda"]))
+    (run_dir,) = run_dirs(tmp_path)
+    saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
+    # resume the finished run without extending it: nothing is trained, everything is restored
+    out = mod.main(tyro.cli(mod.Args, args=["--resume", run_dir, "--no-cuda"]))
+    assert same_state(out["q_network"].state_dict(), saved["q_network"])
+    assert same_state(out["target_network"].state_dict(), saved["target_network"])
+    assert same_state(out["optimizer"].state_dict(), saved["optimizer"])
+    memory, saved_memory = out["replay_buffer"].state_dict(), saved["replay_buffer"]
+    n = saved_memory["count"]  # dqn_atari.py's memory then takes the new episodes' first frames: one entry more
+    assert 0 < n < out["replay_buffer"].capacity if script == "dqn_atari.py" else 0 < n < out["replay_buffer"].size
+    assert memory["count"] == n + (script == "dqn_atari.py")
+    assert all(torch.equal(memory[k][:n], saved_memory[k][:n]) for k in saved_memory if k not in ("pos", "count"))
+
+
+@pytest.mark.parametrize("script", [s for s in SCRIPTS if s != "dqn_atari.py"])
+def test_resumed_run_makes_the_same_updates_as_an_uninterrupted_one(script, tmp_path, monkeypatch):
+    """With the memory checkpointed, 2N steps in one go and N steps then resumed to 2N are identical
+    here because the checkpoint (at N = 1000, a multiple of 10) falls right after a reset step of
+    FixedEpisodeEnv, whose episodes are all the same: the resumed run's fresh episode is the one the
+    uninterrupted run was about to play. What a resume cannot give back in general is the episodes in
+    progress at the checkpoint (env state is not saved): on CartPole the two runs would part there.
+    Wall-clock SPS differs too; it is not compared."""
+    mod = module(script)
+    common = ["--env-id", "FixedEpisodeEnv-v0", "--learning-starts", "200", "--batch-size", "16",
+              "--train-frequency", "2", "--buffer-size", "3000", "--checkpoint-frequency", "1000", "--no-cuda"]
+    # ε falls over the first 300 steps in both (a resume keeps the schedule of the run's first length)
+    results = {}
+    for name, runs in (("straight", [["--total-timesteps", "2000", "--exploration-fraction", "0.15"]]),
+                       ("resumed", [["--total-timesteps", "1000", "--exploration-fraction", "0.3"],
+                                    ["--total-timesteps", "2000", "--resume", "RUN"]])):
+        os.makedirs(tmp_path / name)
+        monkeypatch.chdir(tmp_path / name)
+        for extra in runs:
+            if "RUN" in extra:
+                extra[extra.index("RUN")] = run_dirs(tmp_path / name)[0]
+            out = mod.main(tyro.cli(mod.Args, args=common + extra))
+        (run_dir,) = run_dirs(tmp_path / name)
+        results[name] = (out, scalars(run_dir))
+    (a, logs_a), (b, logs_b) = results["straight"], results["resumed"]
+    for tag in ("losses/td_loss", "losses/q_values", "charts/episodic_return", "charts/epsilon"):
+        assert logs_a[tag] == logs_b[tag], tag
+    assert len(logs_a["losses/td_loss"]) == 18
+    assert same_state(a["q_network"].state_dict(), b["q_network"].state_dict())
+    assert same_state(a["optimizer"].state_dict(), b["optimizer"].state_dict())
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_checkpoints_and_prints_the_resume_command(script, signum, tmp_path):
+    cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags(script, total=200000, every=1000000)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith(f"{script}: run ")  # started: the handlers are in place
+    time.sleep(3)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, err
+    (run_dir,) = run_dirs(tmp_path)
+    path = os.path.join("runs", os.path.basename(run_dir), "checkpoint.pt")
+    assert f"resume with: python {script} --resume {path}" in out
+    step = torch.load(tmp_path / path, weights_only=True)["global_step"]
+    assert 0 < step < 200000 and f"checkpoint written at step {step:,}" in out
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_bad_checkpoints_are_refused_with_a_sentence(script, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    mod = module(script)
+    mod.main(tyro.cli(mod.Args, args=[*flags(script), "--no-cuda"]))
+    (run_dir,) = run_dirs(tmp_path)
+    good = open(os.path.join(run_dir, "checkpoint.pt"), "rb").read()
+    (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
+    (tmp_path / "corrupted.pt").write_bytes(b"\x00" * 4096 + good[4096:])
+    other = "dqn_polyak.py" if script == "dqn.py" else "dqn.py"
+    torch.save({"script": other, "global_step": 5}, tmp_path / "other.pt")
+    cases = [("truncated.pt", "is not a readable checkpoint"), ("corrupted.pt", "is not a readable checkpoint"),
+             ("other.pt", f"is a checkpoint of {other}: resume it with that script"),
+             ("missing.pt", "does not exist")]
+    for name, message in cases:
+        with pytest.raises(SystemExit) as exit_info:
+            mod.main(tyro.cli(mod.Args, args=["--resume", name]))
+        assert message in str(exit_info.value.code), name
+    for bad, message in [(["--learning-rate", "0.5"], "--learning-rate 0.5 differs from the checkpoint's"),
+                         (["--total-timesteps", "10"], "--total-timesteps 10 is below the checkpoint's step")]:
+        with pytest.raises(SystemExit) as exit_info:
+            mod.main(tyro.cli(mod.Args, args=["--resume", run_dir, *bad]))
+        assert message in str(exit_info.value.code)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_finished_run_is_extended_and_its_checkpoint_evaluates(script, tmp_path):
+    total = int(FLAGS[script][1])
+    run_script(script, *flags(script), cwd=tmp_path)
+    (run_dir,) = run_dirs(tmp_path)
+    run_script(script, "--resume", run_dir, "--total-timesteps", str(total + 300), cwd=tmp_path)
+    logged = scalars(run_dir)
+    assert [s for s, _ in logged["charts/SPS"]] == list(range(100, total + 301, 100))
+    assert logged["charts/epsilon"][-1][1] == pytest.approx(float(module(script).Args().end_e))  # schedule kept its length
+    proc = run_script(script, "--eval-only", "--model-path", os.path.join(run_dir, "checkpoint.pt"),
+                      "--eval-episodes", "1", cwd=tmp_path)
+    assert "mean return" in proc.stdout
