@@ -68,7 +68,7 @@ class Args:
     """the replay memory size, in transitions"""
     gamma: float = 0.99
     """the discount factor gamma"""
-    tau: float = 0.01
+    tau: float = 0.05
     """the target network update rate after every gradient step, θ⁻ ← τθ + (1−τ)θ⁻ (benchmark/tau_sweep.py)"""
     batch_size: int = 128
     """the minibatch size of each gradient step, sampled uniformly from the replay memory"""
@@ -416,11 +416,12 @@ class Logger:
     def __init__(self, args: Args, run_name: str, start_step: int = 0, recent_returns=()):
         # a resumed run drops what the old run logged after its checkpoint: one continuous step axis
         self.writer = SummaryWriter(f"runs/{run_name}", purge_step=start_step + 1 if start_step else None)
-        table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-        self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-        hp = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(args).items()}
-        for summary in hparams(hp, {"charts/episodic_return": float("nan"), "eval/episodic_return": float("nan")}):
-            self.writer.file_writer.add_summary(summary)
+        if not start_step:  # a resumed run has them already
+            table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+            hp = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(args).items()}
+            for summary in hparams(hp, {"charts/episodic_return": float("nan"), "eval/episodic_return": float("nan")}):
+                self.writer.file_writer.add_summary(summary)
         self.total, self.tty, self.start_step = args.total_timesteps, sys.stdout.isatty(), start_step
         self.start_time = self.last_print = time.time()
         self.next_report, self.last_step = start_step / self.total + 0.1, start_step

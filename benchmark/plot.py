@@ -1,0 +1,114 @@
+"""Learning curves and a results table from runs' TensorBoard logs.
+
+    python benchmark/plot.py runs/ --out benchmark/results/classic
+    python benchmark/plot.py benchmark/results/work/grid/runs --envs CartPole-v1 --out /tmp/plots
+
+Finds every run directory under the given paths (named {env_id}__{exp_name}__{seed}__{time}, as the
+scripts name them), reads charts/episodic_return with tensorboard's event reader, groups the runs by
+environment and experiment, and writes for each environment two PNGs: the mean over seeds of the
+return (each seed smoothed over 20 episodes) with the seeds' min-max band, against environment
+steps ({env}_steps.png) and against wall-clock time ({env}_time.png). results.md gets a markdown
+table of the final return: mean ± std over seeds of each run's mean of its last 20 episodes, beside
+CleanRL's published figures where there are some.
+"""
+import argparse
+import collections
+import os
+import re
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+
+# CleanRL's published results (3 seeds; dqn.py at 500k steps, dqn_atari.py at 10M)
+CLEANRL = {"CartPole-v1": "488.69 ± 16.11", "Acrobot-v1": "-91.54 ± 7.20", "MountainCar-v0": "-194.95 ± 8.48",
+           "BreakoutNoFrameskip-v4": "366.9 ± 39.9 (10M steps)", "PongNoFrameskip-v4": "20.25 ± 0.41 (10M steps)"}
+RUN = re.compile(r"^(?P<env>.+)__(?P<exp>[^_].*?)__(?P<seed>\d+)__(?P<time>\d+)$")
+
+
+def find_runs(paths):
+    """(env_id, exp_name, seed, run_dir) of every run directory under the paths."""
+    found = []
+    for path in paths:
+        for parent, dirs, files in os.walk(path):
+            if any(f.startswith("events.out.tfevents") for f in files):
+                rel = os.path.relpath(parent, path)
+                rel = rel.split("runs" + os.sep, 1)[-1]  # ALE/Breakout-v5__... keeps its namespace
+                match = RUN.match(rel.replace(os.sep, "/")) or RUN.match(os.path.basename(parent))
+                if match:
+                    found.append((match["env"], match["exp"], int(match["seed"]), parent))
+    return found
+
+
+def episodes(run_dir):
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    events = acc.Scalars("charts/episodic_return") if "charts/episodic_return" in acc.Tags()["scalars"] else []
+    first = min((e.wall_time for tag in acc.Tags()["scalars"] for e in acc.Scalars(tag)[:1]), default=0)
+    return (np.array([e.step for e in events]), np.array([e.wall_time - first for e in events]),
+            np.array([e.value for e in events]))
+
+
+def smooth(values, window=20):
+    out = np.cumsum(values, dtype=float)
+    out[window:] = out[window:] - out[:-window]
+    return out / np.minimum(np.arange(1, len(values) + 1), window)
+
+
+def plot(env_id, groups, axis, out_dir):
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for exp_name, runs in sorted(groups.items()):
+        curves = [(x if axis == "steps" else t, smooth(r)) for _, (x, t, r) in sorted(runs.items()) if len(r)]
+        if not curves:
+            continue
+        end = min(c[0][-1] for c in curves)
+        grid = np.linspace(0, end, 200)
+        ys = np.array([np.interp(grid, x, y) for x, y in curves])
+        ax.plot(grid, ys.mean(0), label=f"{exp_name} ({len(curves)} seeds)")
+        ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.2)
+    ax.set_xlabel("environment steps" if axis == "steps" else "wall-clock time (s)")
+    ax.set_ylabel("episodic return (20-episode mean)")
+    ax.set_title(env_id)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = os.path.join(out_dir, f"{env_id.replace('/', '-')}_{axis}.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("paths", nargs="+", help="directories holding run directories (e.g. runs/)")
+    parser.add_argument("--out", default=os.path.join("benchmark", "results"))
+    parser.add_argument("--envs", nargs="*", help="only these env ids")
+    parser.add_argument("--exps", nargs="*", help="only these experiment names")
+    parser.add_argument("--last", type=int, default=20, help="the final return is the mean of this many last episodes")
+    opts = parser.parse_args()
+    os.makedirs(opts.out, exist_ok=True)
+    data = collections.defaultdict(lambda: collections.defaultdict(dict))
+    for env_id, exp_name, seed, run_dir in find_runs(opts.paths):
+        if (opts.envs and env_id not in opts.envs) or (opts.exps and exp_name not in opts.exps):
+            continue
+        data[env_id][exp_name][seed] = episodes(run_dir)
+    rows = [f"| env | script | seeds | final return (mean ± std of last-{opts.last} means) | CleanRL dqn (published) |",
+            "|---|---|---|---|---|"]
+    for env_id in sorted(data):
+        for axis in ("steps", "time"):
+            print(plot(env_id, data[env_id], axis, opts.out))
+        for exp_name, runs in sorted(data[env_id].items()):
+            finals = [r[-opts.last:].mean() for _, (_, _, r) in sorted(runs.items()) if len(r)]
+            rows.append(f"| {env_id} | {exp_name} | {' '.join(map(str, sorted(runs)))} | "
+                        f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {CLEANRL.get(env_id, '')} |")
+    table = "\n".join(rows) + "\n"
+    with open(os.path.join(opts.out, "results.md"), "w") as f:
+        f.write(table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
