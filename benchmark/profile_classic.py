@@ -1,0 +1,79 @@
+"""Where dqn.py's time goes: the cost of each piece of a step, and of the alternatives that were measured.
+
+    OMP_NUM_THREADS=1 python benchmark/profile_classic.py
+
+Times, on CartPole-v1's sizes (4 observations, 2 actions, 120-84 MLP, batch 128, one torch thread),
+each piece in a tight loop (so best cases: inside the real loop the caches are colder) and then the
+whole loop's pieces as dqn.py runs them, stepping a real env. Microseconds per call.
+"""
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import dqn  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def per_call(fn, n=3000):
+    for _ in range(n // 10):
+        fn()
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - start) / n * 1e6
+
+
+def main():
+    args = dqn.Args()
+    q, target = dqn.QNetwork(4, 2, args.hidden_sizes), dqn.QNetwork(4, 2, args.hidden_sizes)
+    sequential = torch.nn.Sequential(torch.nn.Linear(4, 120), torch.nn.ReLU(), torch.nn.Linear(120, 84),
+                                     torch.nn.ReLU(), torch.nn.Linear(84, 2))
+    obs = np.random.default_rng(0).standard_normal((1, 4)).astype(np.float32)
+    with torch.no_grad():
+        print(f"forward, 1 observation, nn.Sequential of modules: {per_call(lambda: sequential(torch.from_numpy(obs))):7.1f} µs")
+        print(f"forward, 1 observation, F.linear on the weights:  {per_call(lambda: q(torch.from_numpy(obs))):7.1f} µs")
+    print(f"greedy action in numpy (dqn.py on a CPU):          {per_call(lambda: q.greedy_actions(obs)):7.1f} µs")
+
+    memory = dqn.ReplayBuffer(args.buffer_size, (4,), torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        memory.add(rng.standard_normal((100, 4), np.float32), rng.integers(2, size=100), np.ones(100, np.float32),
+                   rng.standard_normal((100, 4), np.float32), np.zeros(100, np.float32))
+    batch = memory.sample(args.batch_size, rng)
+    print(f"replay sample of {args.batch_size}:                            {per_call(lambda: memory.sample(128, rng)):7.1f} µs")
+    for name, kwargs in (("Adam", {}), ("Adam(foreach=True)", {"foreach": True}), ("Adam(fused=True), dqn.py", {"fused": True})):
+        optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, **kwargs)
+        print(f"gradient step, {name:<25}: {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+
+    # the pieces as the loop runs them: acting greedily, a real vector env, storing, a gradient step every 10
+    envs = dqn.make_envs(args, "profile", 1, False)
+    optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, fused=True)
+    obs, _ = envs.reset(seed=1)
+    autoreset = np.zeros(1, dtype=bool)
+    spent = np.zeros(4)
+    n = 20000
+    for step in range(1, n + 1):
+        t0 = time.perf_counter()
+        actions = dqn.select_actions(q, obs, 0.05, 2, rng)
+        t1 = time.perf_counter()
+        next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+        t2 = time.perf_counter()
+        real = ~autoreset
+        memory.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
+        autoreset, obs = terminations | truncations, next_obs
+        t3 = time.perf_counter()
+        if step % 10 == 0:
+            dqn.td_update(q, target, optimizer, memory.sample(128, rng), 0.99)
+        spent += [t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3]
+    spent = spent / n * 1e6
+    print(f"in the loop, per environment step: act {spent[0]:.1f} µs, env step {spent[1]:.1f} µs, "
+          f"store {spent[2]:.1f} µs, learn {spent[3]:.1f} µs (one gradient step per 10): {spent.sum():.1f} µs")
+
+
+if __name__ == "__main__":
+    main()
