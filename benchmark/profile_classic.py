@@ -50,30 +50,37 @@ def main():
         optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, **kwargs)
         print(f"gradient step, {name:<25}: {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
 
-    # the pieces as the loop runs them: acting greedily, a real vector env, storing, a gradient step every 10
+    # the pieces as the loop runs them: acting at ε = 0.05, a real vector env, storing, a gradient step every 10;
+    # twice, acting with the numpy forward dqn.py uses on a CPU and with the torch one, alternately
+    def torch_greedy(obs):
+        with torch.no_grad():
+            return q(torch.from_numpy(obs)).argmax(dim=1).numpy()
+
     envs = dqn.make_envs(args, "profile", 1, False)
     optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, fused=True)
     obs, _ = envs.reset(seed=1)
     autoreset = np.zeros(1, dtype=bool)
-    spent = np.zeros(4)
-    n = 20000
-    for step in range(1, n + 1):
-        t0 = time.perf_counter()
-        actions = dqn.select_actions(q, obs, 0.05, 2, rng)
-        t1 = time.perf_counter()
-        next_obs, rewards, terminations, truncations, infos = envs.step(actions)
-        t2 = time.perf_counter()
-        real = ~autoreset
-        memory.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
-        autoreset, obs = terminations | truncations, next_obs
-        t3 = time.perf_counter()
-        if step % 10 == 0:
-            dqn.td_update(q, target, optimizer, memory.sample(128, rng), 0.99)
-        spent += [t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3]
-    spent = spent / n * 1e6
-    print(f"in the loop, per environment step: act {spent[0]:.1f} µs, env step {spent[1]:.1f} µs, "
-          f"store {spent[2]:.1f} µs, learn {spent[3]:.1f} µs (one gradient step per 10): {spent.sum():.1f} µs")
-
+    spent = {"numpy": np.zeros(4), "torch": np.zeros(4)}
+    n = 5000
+    for _ in range(4):
+        for name, greedy in (("numpy", q.greedy_actions), ("torch", torch_greedy)):
+            for step in range(1, n + 1):
+                t0 = time.perf_counter()
+                actions = greedy(obs) if rng.random() >= 0.05 else rng.integers(2, size=1)
+                t1 = time.perf_counter()
+                next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+                t2 = time.perf_counter()
+                real = ~autoreset
+                memory.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
+                autoreset, obs = terminations | truncations, next_obs
+                t3 = time.perf_counter()
+                if step % 10 == 0:
+                    dqn.td_update(q, target, optimizer, memory.sample(128, rng), 0.99)
+                spent[name] += [t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3]
+    for name, times in spent.items():
+        times = times / (4 * n) * 1e6
+        print(f"in the loop, acting in {name}, per environment step: act {times[0]:.1f} µs, env step {times[1]:.1f} µs, "
+              f"store {times[2]:.1f} µs, learn {times[3]:.1f} µs (a gradient step per 10): {times.sum():.1f} µs")
 
 if __name__ == "__main__":
     main()
