@@ -516,10 +516,12 @@ def main(args: Args):
     replay_buffer = ReplayBuffer(args.buffer_size, obs_space.shape, device)
     # the ε schedule keeps the run's first length when a resume extends it
     exploration_steps = args.exploration_fraction * args.total_timesteps
-    global_step, recent_returns = 0, ()
+    global_step, recent_returns, learning_starts = 0, (), args.learning_starts
     if checkpoint is not None:
         global_step, exploration_steps = checkpoint["global_step"], checkpoint["exploration_steps"]
         recent_returns = restore(checkpoint, q_network, target_network, optimizer, replay_buffer, rng)
+        if checkpoint["replay_buffer"] is None:  # resumed with an empty memory: fill it again first
+            learning_starts = global_step + args.learning_starts
     checkpoint = None  # let the memory-mapped file go
 
     logger = Logger(args, run_name, global_step, recent_returns)
@@ -556,7 +558,7 @@ def main(args: Args):
         if "episode" in infos:
             logger.episodes(infos, global_step)
 
-        if global_step > args.learning_starts:
+        if global_step > learning_starts:
             for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
                 loss, q_values = td_update(q_network, target_network, optimizer,
                                            replay_buffer.sample(args.batch_size, rng), args.gamma)

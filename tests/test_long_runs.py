@@ -175,3 +175,15 @@ def test_a_finished_run_is_extended_and_its_checkpoint_evaluates(script, tmp_pat
     proc = run_script(script, "--eval-only", "--model-path", os.path.join(run_dir, "checkpoint.pt"),
                       "--eval-episodes", "1", cwd=tmp_path)
     assert "mean return" in proc.stdout
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_resume_without_the_memory_refills_it_before_learning(script, tmp_path):
+    total, learning_starts = int(FLAGS[script][1]), int(FLAGS[script][3])
+    run_script(script, *flags(script), "--no-checkpoint-buffer", cwd=tmp_path)
+    (run_dir,) = run_dirs(tmp_path)
+    run_script(script, "--resume", run_dir, "--total-timesteps", str(total + learning_starts + 300), cwd=tmp_path)
+    steps = [s for s, _ in scalars(run_dir)["losses/td_loss"]]
+    # learning pauses for learning_starts steps after the resume, then goes on
+    assert steps == list(range(learning_starts + 100, total + 1, 100)) + \
+        list(range(total + learning_starts + 100, total + learning_starts + 301, 100))
