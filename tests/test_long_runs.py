@@ -45,7 +45,7 @@ def same_state(a, b):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_killed_run_resumes_with_one_continuous_step_axis(script, tmp_path):
-    total = 20000 if script != "dqn_atari.py" else 1500  # long enough to be killed midway
+    total = 50000 if script != "dqn_atari.py" else 1500  # long enough to be killed midway
     cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags(script, total=total, every=total // 10)]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL)
     deadline = time.time() + 120
