@@ -124,7 +124,7 @@ def check_args(args: Args):
         fail("--eval-only needs --model-path PATH, a model saved by --save-model.")
 
 
-def check_env(env_id: str, capture_video: bool):
+def check_env(env_id: str):
     """Make the game once to see that it is an Atari game this script can run; returns its action space."""
     gym.register_envs(ale_py)
     try:
@@ -562,7 +562,7 @@ def main(args: Args):
     saved = load_model(args.model_path) if args.eval_only else None
     if saved is not None:  # evaluate on the environment the model was trained on
         args.env_id = saved["args"]["env_id"]
-    act_space = check_env(args.env_id, args.capture_video)
+    act_space = check_env(args.env_id)
     if not args.eval_only:
         check_memory(args)
     run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
