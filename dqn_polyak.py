@@ -290,6 +290,7 @@ class QNetwork(nn.Module):
         super().__init__()
         widths = (obs_dim, *hidden_sizes, n_actions)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self._numpy_views, self._numpy_views_of = [], None  # see greedy_actions
 
     def forward(self, x):
         # F.linear on the layers' weights, not layer(x): at these sizes nn.Module's call machinery costs
@@ -301,16 +302,21 @@ class QNetwork(nn.Module):
 
     def greedy_actions(self, obs: np.ndarray) -> np.ndarray:
         """argmax_a Q(obs, a) for the acting step, as numpy actions for the environments."""
-        if self.layers[0].weight.is_cpu:
-            # numpy over views of the weights (shared memory: every optimizer step is seen). For a few
-            # observations torch's per-op dispatch dominates; this halves the acting step's cost.
-            *hidden, output = [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in self.layers]
+        first = self.layers[0].weight
+        if first.is_cpu:
+            # numpy over views of the weights: for a few observations torch's per-op dispatch costs more than
+            # the arithmetic. The views share the parameters' memory, so every optimizer step is seen; they
+            # are made again only when the parameters are replaced (.to(), load_state_dict(assign=True)).
+            if self._numpy_views_of != first.data_ptr():
+                self._numpy_views = [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in self.layers]
+                self._numpy_views_of = first.data_ptr()
+            *hidden, (weight, bias) = self._numpy_views
             x = obs
-            for weight, bias in hidden:
-                x = np.maximum(x @ weight.T + bias, 0)
-            return (x @ output[0].T + output[1]).argmax(axis=1)
+            for hidden_weight, hidden_bias in hidden:
+                x = np.maximum(x @ hidden_weight.T + hidden_bias, 0)
+            return (x @ weight.T + bias).argmax(axis=1)
         with torch.no_grad():
-            obs = torch.as_tensor(obs, dtype=torch.float32, device=self.layers[0].weight.device)
+            obs = torch.as_tensor(obs, dtype=torch.float32, device=first.device)
             return self(obs).argmax(dim=1).cpu().numpy()
 
 
@@ -551,8 +557,10 @@ def main(args: Args):
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
         # A sub-env that ended last step was reset by this one (final obs -> reset obs): not a transition.
         # Truncated episodes keep done=False so their last transition bootstraps; terminated ones do not.
-        real = ~autoreset
-        replay_buffer.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
+        transition = obs, actions, rewards, next_obs, terminations
+        if autoreset.any():  # boolean indexing copies: only on the steps that need it
+            transition = [x[~autoreset] for x in transition]
+        replay_buffer.add(*transition)
         autoreset = terminations | truncations
         obs = next_obs
         if "episode" in infos:

@@ -97,6 +97,34 @@ def test_update_target_is_the_polyak_formula(script, tau):
             assert torch.allclose(value, tau * online.state_dict()[name] + (1 - tau) * before[name])
 
 
+def test_numpy_acting_follows_the_network(script):
+    """The CPU acting path (numpy over cached views of the weights) picks the torch forward's argmax
+    after optimizer steps, a load_state_dict, and parameters replaced outright."""
+    mod = module(script)
+    torch.manual_seed(0)
+    net, other = mod.QNetwork(4, 3, (16, 8)), mod.QNetwork(4, 3, (16, 8))
+    optimizer = torch.optim.Adam(net.parameters(), lr=0.1)
+    obs = np.random.default_rng(0).standard_normal((256, 4)).astype(np.float32)
+
+    def torch_argmax():
+        with torch.no_grad():
+            return net(torch.from_numpy(obs)).argmax(dim=1).numpy()
+
+    seen = []
+    for _ in range(5):  # each step moves the weights in place: the views must see it
+        assert np.array_equal(net.greedy_actions(obs), torch_argmax())
+        seen.append(net.greedy_actions(obs))
+        loss = -net(torch.from_numpy(obs))[:, 0].mean()  # pushes every action towards 0
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert len({a.tobytes() for a in seen}) > 1  # the actions did change, so a stale view would have shown
+    net.load_state_dict(other.state_dict())
+    assert np.array_equal(net.greedy_actions(obs), torch_argmax())
+    net.load_state_dict({k: v.clone() + 1.0 for k, v in other.state_dict().items()}, assign=True)
+    assert np.array_equal(net.greedy_actions(obs), torch_argmax())
+
+
 # ---------------------------------------------------------------- bad input: one sentence, no traceback
 BAD_INPUTS = [
     (["--env-id", "CartPol-v1"], "unknown environment id 'CartPol-v1'"),
