@@ -1,6 +1,6 @@
 """Where dqn.py's time goes: the cost of each piece of a step, and of the alternatives that were measured.
 
-    OMP_NUM_THREADS=1 python benchmark/profile_classic.py
+    OMP_NUM_THREADS=1 python benchmark/profile_classic.py [--compile]
 
 Times, on CartPole-v1's sizes (4 observations, 2 actions, 120-84 MLP, batch 128, one torch thread),
 each piece in a tight loop (so best cases: inside the real loop the caches are colder) and then the
@@ -49,6 +49,15 @@ def main():
     for name, kwargs in (("Adam", {}), ("Adam(foreach=True)", {"foreach": True}), ("Adam(fused=True), dqn.py", {"fused": True})):
         optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, **kwargs)
         print(f"gradient step, {name:<25}: {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+    torch.set_num_threads(2)
+    print(f"gradient step, fused, two torch threads    : {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+    torch.set_num_threads(1)
+    if "--compile" in sys.argv:  # slow: compiles with the C++ toolchain
+        compiled = torch.compile(dqn.td_update)
+        start = time.perf_counter()
+        compiled(q, target, optimizer, batch, 0.99)
+        print(f"torch.compile(td_update): first call (compiling) {time.perf_counter() - start:.1f} s")
+        print(f"gradient step, fused, compiled            : {per_call(lambda: compiled(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
 
     # the pieces as the loop runs them: acting at ε = 0.05, a real vector env, storing, a gradient step every 10;
     # twice, acting with the numpy forward dqn.py uses on a CPU and with the torch one, alternately
@@ -70,8 +79,10 @@ def main():
                 t1 = time.perf_counter()
                 next_obs, rewards, terminations, truncations, infos = envs.step(actions)
                 t2 = time.perf_counter()
-                real = ~autoreset
-                memory.add(obs[real], actions[real], rewards[real], next_obs[real], terminations[real])
+                transition = obs, actions, rewards, next_obs, terminations
+                if autoreset.any():  # as dqn.py: the reset step is not stored
+                    transition = [x[~autoreset] for x in transition]
+                memory.add(*transition)
                 autoreset, obs = terminations | truncations, next_obs
                 t3 = time.perf_counter()
                 if step % 10 == 0:

@@ -39,6 +39,12 @@ def main():
     results = []
     work = os.path.join(ROOT, "benchmark", "results", "work", "speed_classic")
     os.makedirs(work, exist_ok=True)
+    # start-up (imports, env and network set-up, Adam's first call): a 1,000-step run without learning
+    cmd = [sys.executable, os.path.join(ROOT, opts.script), "--total-timesteps", "1000", "--learning-starts", "1000",
+           "--checkpoint-frequency", "0", "--no-cuda", *opts.extra]
+    start = time.perf_counter()
+    subprocess.run(cmd, cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)
+    print(f"{opts.script} start-up and 1,000 steps: {time.perf_counter() - start:.1f} s", flush=True)
     for seed in opts.seeds:
         cmd = [sys.executable, os.path.join(ROOT, opts.script), "--seed", str(seed), "--no-cuda", *opts.extra]
         start = time.perf_counter()
