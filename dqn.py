@@ -219,8 +219,13 @@ class Interrupt:
 
     def __init__(self):
         self.signum = 0
-        signal.signal(signal.SIGINT, self.handle)
-        signal.signal(signal.SIGTERM, self.handle)
+        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore(self):
+        """The handlers from before, once the run is checkpointed (for callers of main() in one process)."""
+        for sig, handler in self.previous.items():
+            if handler is not None:  # None: a handler not set from Python, which cannot be put back
+                signal.signal(sig, handler)
 
     def handle(self, signum, frame):
         if self.signum:
@@ -581,6 +586,7 @@ def main(args: Args):
             break
     if args.checkpoint_frequency or interrupt.signum:
         write_checkpoint()
+    interrupt.restore()
     logger.progress(global_step, logger.sps(global_step), final=True)
     envs.close()
     if interrupt.signum:

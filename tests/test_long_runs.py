@@ -87,6 +87,21 @@ def test_resume_restores_weights_optimizer_and_memory_bit_for_bit(script, tmp_pa
     assert all(torch.equal(memory[k][:n], saved_memory[k][:n]) for k in saved_memory if k not in ("pos", "count"))
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_main_gives_the_signal_handlers_back(script, tmp_path, monkeypatch):
+    """In-process callers (notebooks, tests) get their own Ctrl-C and SIGTERM handling back after a run."""
+    monkeypatch.chdir(tmp_path)
+    mod = module(script)
+    mine = lambda signum, frame: None  # noqa: E731
+    before = {sig: signal.signal(sig, mine) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        mod.main(tyro.cli(mod.Args, args=[*flags(script, total=600), "--no-cuda"]))
+        assert signal.getsignal(signal.SIGINT) is mine and signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
 @pytest.mark.parametrize("script", [s for s in SCRIPTS if s != "dqn_atari.py"])
 def test_resumed_run_makes_the_same_updates_as_an_uninterrupted_one(script, tmp_path, monkeypatch):
     """With the memory checkpointed, 2N steps in one go and N steps then resumed to 2N are identical
