@@ -6,6 +6,7 @@ Times, on CartPole-v1's sizes (4 observations, 2 actions, 120-84 MLP, batch 128,
 each piece in a tight loop (so best cases: inside the real loop the caches are colder) and then the
 whole loop's pieces as dqn.py runs them, stepping a real env. Microseconds per call.
 """
+import copy
 import os
 import sys
 import time
@@ -26,6 +27,26 @@ def per_call(fn, n=3000):
     for _ in range(n):
         fn()
     return (time.perf_counter() - start) / n * 1e6
+
+
+def hand_written_td_update(q_network, target_network, optimizer, batch, gamma: float):
+    """dqn.td_update with the 120-84 MLP's gradient written out instead of autograd (not used by
+    dqn.py: it shows what autograd's bookkeeping costs). The same gradients, bit for bit (checked below)."""
+    obs, actions, rewards, next_obs, dones = batch
+    with torch.no_grad():
+        (w1, b1), (w2, b2), (w3, b3) = [(layer.weight, layer.bias) for layer in q_network.layers]
+        td_target = rewards + gamma * target_network(next_obs).max(dim=1).values * (1 - dones)
+        h1 = torch.relu(torch.addmm(b1, obs, w1.t()))
+        h2 = torch.relu(torch.addmm(b2, h1, w2.t()))
+        out = torch.addmm(b3, h2, w3.t())
+        d = (2.0 / len(obs)) * (out.gather(1, actions.unsqueeze(1)).squeeze(1) - td_target)  # d(MSE)/dQ(s,a)
+        d_out = torch.zeros_like(out).scatter_(1, actions.unsqueeze(1), d.unsqueeze(1))
+        w3.grad, b3.grad = d_out.t() @ h2, d_out.sum(0)
+        d_h2 = (d_out @ w3) * (h2 > 0)
+        w2.grad, b2.grad = d_h2.t() @ h1, d_h2.sum(0)
+        d_h1 = (d_h2 @ w2) * (h1 > 0)
+        w1.grad, b1.grad = d_h1.t() @ obs, d_h1.sum(0)
+    optimizer.step()
 
 
 def main():
@@ -49,6 +70,13 @@ def main():
     for name, kwargs in (("Adam", {}), ("Adam(foreach=True)", {"foreach": True}), ("Adam(fused=True), dqn.py", {"fused": True})):
         optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, **kwargs)
         print(f"gradient step, {name:<25}: {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+    hand = copy.deepcopy(q)
+    hand_optimizer = torch.optim.Adam(hand.parameters(), lr=args.learning_rate, fused=True)
+    dqn.td_update(q, target, optimizer, batch, 0.99)
+    hand_written_td_update(hand, target, hand_optimizer, batch, 0.99)
+    assert all(torch.equal(a.grad, b.grad) for a, b in zip(q.parameters(), hand.parameters()))
+    print(f"gradient step, fused, hand-written gradient: "
+          f"{per_call(lambda: hand_written_td_update(hand, target, hand_optimizer, batch, 0.99), 1000):7.1f} µs")
     torch.set_num_threads(2)
     print(f"gradient step, fused, two torch threads    : {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
     torch.set_num_threads(1)
