@@ -102,8 +102,10 @@ def check_args(args: Args):
     for name in positive:
         if getattr(args, name) <= 0:
             fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}.")
-    if args.learning_rate <= 0:
-        fail(f"--learning-rate must be positive, got {args.learning_rate}.")
+    if not 0 < args.learning_rate < float("inf"):  # written so that nan fails too
+        fail(f"--learning-rate must be a positive number, got {args.learning_rate}.")
+    if not 0 <= args.seed < 2**32:  # numpy's legacy seeding takes no more
+        fail(f"--seed must be in [0, 2**32 - 1], got {args.seed}.")
     if args.torch_threads < 0:
         fail(f"--torch-threads must be 0 (torch's default) or more, got {args.torch_threads}.")
     if args.batch_size > args.buffer_size:

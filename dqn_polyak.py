@@ -98,8 +98,10 @@ def check_args(args: Args):
     for name in positive:
         if getattr(args, name) <= 0:
             fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}.")
-    if args.learning_rate <= 0:
-        fail(f"--learning-rate must be positive, got {args.learning_rate}.")
+    if not 0 < args.learning_rate < float("inf"):  # written so that nan fails too
+        fail(f"--learning-rate must be a positive number, got {args.learning_rate}.")
+    if not 0 <= args.seed < 2**32:  # numpy's legacy seeding takes no more
+        fail(f"--seed must be in [0, 2**32 - 1], got {args.seed}.")
     if not args.hidden_sizes or min(args.hidden_sizes) <= 0:
         fail(f"--hidden-sizes must be one or more positive integers, got {args.hidden_sizes}.")
     if args.torch_threads < 0:

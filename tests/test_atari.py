@@ -155,6 +155,8 @@ def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
     (["--env-id", "ALE/Breakou-v5"], "unknown Atari environment id 'ALE/Breakou-v5'"),
     (["--learning-starts", "8"], "--learning-starts (8) must be at least --batch-size (32)"),
     (["--eval-only", "--model-path", "missing.pt"], "--model-path missing.pt does not exist"),
+    (["--learning-rate", "nan"], "--learning-rate must be a positive number"),
+    (["--seed", "-3"], "--seed must be in [0, 2**32 - 1]"),
 ])
 def test_bad_input_is_one_clear_sentence(flags, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
