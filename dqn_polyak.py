@@ -152,6 +152,20 @@ def check_env(env_id: str, capture_video: bool):
     return obs_space, act_space
 
 
+def check_memory(args: Args, obs_dim: int):
+    """Refuse a replay memory the machine cannot hold now, instead of failing (or swapping) later in the run."""
+    need = args.buffer_size * ReplayBuffer.bytes_per_entry(obs_dim)
+    try:
+        with open("/proc/meminfo") as f:
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration):
+        return  # not Linux: nothing to compare with
+    if need + 1.0e9 > available:  # ~1 GB for torch, the envs and the batches
+        fail(f"--buffer-size {args.buffer_size:,} needs {need / 1e9:.1f} GB of replay memory (+1 GB for the rest), "
+             f"but this machine has {available / 1e9:.1f} GB available: lower --buffer-size "
+             f"(e.g. --buffer-size {max(int((available - 1.5e9) / ReplayBuffer.bytes_per_entry(obs_dim)), 0):,}).")
+
+
 def load_model(path: str) -> dict:
     if not os.path.isfile(path):
         fail(f"--model-path {path} does not exist (a model is saved by --save-model as runs/RUN/EXP_NAME.pt).")
@@ -348,6 +362,10 @@ class ReplayBuffer:
         self.rewards = np.zeros(size, dtype=np.float32)
         self.dones = np.zeros(size, dtype=np.float32)
 
+    @staticmethod
+    def bytes_per_entry(obs_dim: int) -> int:
+        return 2 * 4 * obs_dim + 8 + 4 + 4  # obs and next_obs, action, reward, done
+
     def add(self, obs, actions, rewards, next_obs, dones):
         n = len(obs)
         idx = slice(self.pos, self.pos + n) if self.pos + n <= self.size else (self.pos + np.arange(n)) % self.size
@@ -503,6 +521,8 @@ def main(args: Args):
     if saved is not None:  # evaluate on the environment and network the model was trained with
         args.env_id, args.hidden_sizes = saved["args"]["env_id"], tuple(saved["args"]["hidden_sizes"])
     obs_space, act_space = check_env(args.env_id, args.capture_video)
+    if not args.eval_only:
+        check_memory(args, obs_space.shape[0])
     run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
     random.seed(args.seed)

@@ -52,6 +52,13 @@ def test_replay_holds_exactly_the_real_transitions(script, num_envs, buffer_size
         assert done == float(next_obs[2] == length)
 
 
+def test_replay_memory_size_is_what_the_memory_check_counts(script):
+    mod = module(script)
+    buffer = mod.ReplayBuffer(1000, (6,), torch.device("cpu"))
+    arrays = (buffer.obs, buffer.next_obs, buffer.actions, buffer.rewards, buffer.dones)
+    assert sum(a.nbytes for a in arrays) == 1000 * mod.ReplayBuffer.bytes_per_entry(6)
+
+
 def test_replay_sample_shapes_and_range(script):
     mod = module(script)
     buffer = mod.ReplayBuffer(10, (2,), torch.device("cpu"))
@@ -144,6 +151,7 @@ BAD_INPUTS = [
     (["--seed", "-1"], "--seed must be in [0, 2**32 - 1]"),
     (["--hidden-sizes", "64", "0"], "--hidden-sizes must be one or more positive integers"),
     (["--tau", "0"], "--tau must be in (0, 1]"),
+    (["--buffer-size", "100000000000"], "--buffer-size 100,000,000,000 needs 4800.0 GB of replay memory"),
     (["--eval-only"], "--eval-only needs --model-path"),
     (["--eval-only", "--model-path", "nope.pt"], "--model-path nope.pt does not exist"),
 ]
