@@ -158,7 +158,8 @@ def check_memory(args: Args):
 
 def load_model(path: str) -> dict:
     if not os.path.isfile(path):
-        fail(f"--model-path {path} does not exist (a model is saved by --save-model as runs/RUN/EXP_NAME.pt).")
+        fail(f"--model-path {path} {'is a directory' if os.path.isdir(path) else 'does not exist'} "
+             "(a model is saved by --save-model as runs/RUN/EXP_NAME.pt).")
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:
