@@ -1,7 +1,7 @@
 # DQN on Atari (ale-py), one file: the Nature CNN on 84x84x4 grayscale stacks, Mnih et al. 2015's preprocessing.
-# Experience replay, a TD target from a separate target network, ε-greedy; the target network is a hard
-# copy of the online one every `target_network_frequency` steps. The replay memory stores each frame once
-# (≈7 KB a transition, 7 GB for 1M) and rebuilds the 4-frame stacks when it samples.
+# Experience replay, a TD target from a separate target network, ε-greedy; the target network is a hard copy of
+# the online one every `target_network_frequency` steps. The replay memory stores each frame once (≈7 KB a
+# transition, 7 GB for 1M) and rebuilds the 4-frame stacks when it samples.
 # Run `python dqn_atari.py --help` for the flags; README.md explains the algorithm and the logs.
 import os
 import random
@@ -23,258 +23,176 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
 SCRIPT = os.path.basename(__file__)
-STACK = 4  # frames in an observation
 NETWORK = "nature_cnn"  # saved with each model, so a model of another script's network is refused
+STACK = 4  # frames in an observation
+gym.register_envs(ale_py)
 
 
 @dataclass
 class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment (part of the run directory's name)"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch and the environments)"""
-    torch_deterministic: bool = True
-    """if toggled, sets `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda is used when available"""
-    torch_threads: int = 0
-    """CPU threads for torch (0 keeps torch's default, one per core: fastest for this network)"""
-    bf16: bool = False
-    """if toggled, the gradient steps compute in bfloat16 (autocast; weights and Adam stay fp32): ~2x on a CPU with AVX-512 BF16"""
-    capture_video: bool = False
-    """if toggled, records videos of the first environment's episodes to `videos/{run}/`"""
-    save_model: bool = False
-    """if toggled, saves the model to `runs/{run}/{exp_name}.pt` and then evaluates it"""
-    eval_episodes: int = 10
-    """the number of episodes the saved model is evaluated for (at ε = end_e)"""
-    eval_only: bool = False
-    """if toggled, trains nothing: evaluates the model at `--model-path`"""
-    model_path: str = ""
-    """a model saved by `--save-model` (or a checkpoint), for `--eval-only`"""
-    checkpoint_frequency: int = 250000
-    """the environment steps between checkpoints to `runs/{run}/checkpoint.pt`, also written at the end (0: none)"""
-    checkpoint_buffer: bool = False
-    """if toggled, checkpoints hold the replay memory too (7 GB at 1M transitions), so a resumed run keeps it"""
-    resume: str = ""
-    """a checkpoint, or its run directory, to continue: same run directory, counters, schedule and logs"""
+    exp_name: str = SCRIPT[: -len(".py")]  # the name of this experiment (part of the run directory's name)
+    seed: int = 1  # seed of the experiment (python, numpy, torch and the environments)
+    torch_deterministic: bool = True  # if toggled, sets `torch.backends.cudnn.deterministic=True`
+    cuda: bool = True  # if toggled, cuda is used when available
+    torch_threads: int = 0  # CPU threads for torch (0: torch's default, one per core, fastest for this network)
+    bf16: bool = False  # if toggled, gradient steps compute in bfloat16 autocast (fp32 weights, Adam): see README's Speed
+    capture_video: bool = False  # if toggled, records videos of the first environment's episodes to `videos/{run}/`
+    save_model: bool = False  # if toggled, saves the model to `runs/{run}/{exp_name}.pt` and then evaluates it
+    eval_episodes: int = 10  # the number of episodes the saved model is evaluated for (at ε = end_e)
+    eval_only: bool = False  # if toggled, trains nothing: evaluates the model at `--model-path`
+    model_path: str = ""  # a model saved by `--save-model` (or a checkpoint), for `--eval-only`
+    checkpoint_frequency: int = 250000  # steps between checkpoints to `runs/{run}/checkpoint.pt`, and at the end (0: none)
+    checkpoint_buffer: bool = False  # if toggled, checkpoints hold the replay memory too (7 GB at 1M transitions)
+    resume: str = ""  # a checkpoint, or its run directory, to continue (same run directory, schedule and logs)
 
     # Algorithm specific arguments
-    env_id: str = "BreakoutNoFrameskip-v4"
-    """the id of the environment (NoFrameskip-v4 or ALE/...-v5)"""
-    total_timesteps: int = 10000000
-    """total environment steps of the experiment (summed over all environments)"""
-    learning_rate: float = 1e-4
-    """the learning rate of the optimizer (Adam)"""
-    num_envs: int = 1
-    """the number of parallel environments"""
-    buffer_size: int = 1000000
-    """the replay memory size, in transitions"""
-    gamma: float = 0.99
-    """the discount factor gamma"""
-    tau: float = 1.0
-    """the target network update rate: θ⁻ ← τθ + (1−τ)θ⁻ (1 is a hard copy)"""
-    target_network_frequency: int = 1000
-    """the environment steps between target network updates"""
-    batch_size: int = 32
-    """the minibatch size of each gradient step, sampled uniformly from the replay memory"""
-    start_e: float = 1.0
-    """the starting epsilon for exploration"""
-    end_e: float = 0.01
-    """the final epsilon for exploration"""
-    exploration_fraction: float = 0.10
-    """the fraction of `total_timesteps` over which epsilon goes from start_e to end_e"""
-    learning_starts: int = 80000
-    """the environment step at which learning starts"""
-    train_frequency: int = 4
-    """the environment steps between gradient steps"""
+    env_id: str = "BreakoutNoFrameskip-v4"  # the id of the environment (NoFrameskip-v4 or ALE/...-v5)
+    total_timesteps: int = 10000000  # total environment steps of the experiment (summed over all environments)
+    learning_rate: float = 1e-4  # the learning rate of the optimizer (Adam)
+    num_envs: int = 1  # the number of parallel environments
+    buffer_size: int = 1000000  # the replay memory size, in transitions
+    gamma: float = 0.99  # the discount factor gamma
+    tau: float = 1.0  # the target network update rate: θ⁻ ← τθ + (1−τ)θ⁻ (1 is a hard copy)
+    target_network_frequency: int = 1000  # the environment steps between target network updates
+    batch_size: int = 32  # the minibatch size of each gradient step, sampled uniformly from the replay memory
+    start_e: float = 1.0  # the starting epsilon for exploration
+    end_e: float = 0.01  # the final epsilon for exploration
+    exploration_fraction: float = 0.10  # the fraction of `total_timesteps` over which epsilon falls to end_e
+    learning_starts: int = 80000  # the environment step at which learning starts
+    train_frequency: int = 4  # the environment steps between gradient steps
 
 
-# ---------------------------------------------------------------- input checks (before any allocation)
-def fail(message: str):
-    raise SystemExit(f"{SCRIPT}: error: {message}")
+# ---------------------------------------------------------------- the network
+class QNetwork(nn.Module):
+    """The Nature DQN: three convolutions and a 512-unit layer over a stack of 84x84 frames."""
+
+    def __init__(self, n_actions: int):
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.Conv2d(STACK, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(3136, 512), nn.ReLU(),
+            nn.Linear(512, n_actions),
+        )
+
+    def forward(self, x):
+        # uint8 frames in, scaled here so the replay memory keeps them as bytes; channels-last is the layout
+        # oneDNN's and cuDNN's fastest convolutions use (the network is made channels-last too)
+        return self.layers((x / 255.0).contiguous(memory_format=torch.channels_last))
+
+    def greedy_actions(self, obs: np.ndarray) -> np.ndarray:
+        """argmax_a Q(obs, a) for the acting step, as numpy actions for the environments."""
+        with torch.no_grad():
+            return self(torch.from_numpy(obs).to(self.layers[0].weight.device)).argmax(dim=1).cpu().numpy()
 
 
-def check_args(args: Args):
-    if args.checkpoint_frequency < 0:
-        fail(f"--checkpoint-frequency must be 0 (no checkpoints) or more, got {args.checkpoint_frequency}.")
-    positive = ["total_timesteps", "num_envs", "buffer_size", "batch_size", "target_network_frequency",
-                "train_frequency", "eval_episodes"]
-    for name in positive:
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}.")
-    if not 0 < args.learning_rate < float("inf"):  # written so that nan fails too
-        fail(f"--learning-rate must be a positive number, got {args.learning_rate}.")
-    if not 0 <= args.seed < 2**32:  # numpy's legacy seeding takes no more
-        fail(f"--seed must be in [0, 2**32 - 1], got {args.seed}.")
-    if args.torch_threads < 0:
-        fail(f"--torch-threads must be 0 (torch's default) or more, got {args.torch_threads}.")
-    if args.batch_size > args.buffer_size:
-        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size}).")
-    if args.learning_starts < args.batch_size:
-        fail(f"--learning-starts ({args.learning_starts}) must be at least --batch-size ({args.batch_size}), "
-             "so that the first minibatch can be sampled.")
-    if not 0 < args.exploration_fraction <= 1:
-        fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}.")
-    if not 0 <= args.gamma <= 1:
-        fail(f"--gamma must be in [0, 1], got {args.gamma}.")
-    if not 0 < args.tau <= 1:
-        fail(f"--tau must be in (0, 1], got {args.tau}.")
-    for name in ("start_e", "end_e"):
-        if not 0 <= getattr(args, name) <= 1:
-            fail(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}.")
-    if args.eval_only and not args.model_path:
-        fail("--eval-only needs --model-path PATH, a model saved by --save-model.")
+# ---------------------------------------------------------------- the replay memory
+class ReplayBuffer:
+    """Each frame stored once, each environment's stream in its own column of a ring; stacks rebuilt on sampling.
+
+    Every step, each environment writes one entry: the newest frame of the observation it returned, that
+    observation's step in its episode (0 for a reset observation), and the action, reward and done of the
+    transition that led to it (none for a reset). The stack of entry j is the frames of j-3..j, with those
+    before the episode's start replaced by its first frame: exactly FrameStackObservation's padding.
+    A transition is the pair of entries (j-1, j) of one column where j is not a reset. Reset entries take a
+    slot too, so the memory holds slightly fewer than `size` transitions (one fewer per episode).
+    """
+
+    ARRAYS = ("frames", "t", "actions", "rewards", "dones")
+
+    def __init__(self, size: int, num_envs: int, device: torch.device):
+        self.capacity, self.num_envs, self.pos, self.count, self.device = max(size // num_envs, STACK + 1), num_envs, 0, 0, device
+        self.frames = np.zeros((self.capacity, num_envs, 84, 84), dtype=np.uint8)
+        self.t = np.zeros((self.capacity, num_envs), dtype=np.int32)
+        self.actions = np.zeros((self.capacity, num_envs), dtype=np.uint8)  # ALE has at most 18 actions
+        self.rewards = np.zeros((self.capacity, num_envs), dtype=np.float32)
+        self.dones = np.zeros((self.capacity, num_envs), dtype=np.bool_)
+
+    @staticmethod
+    def bytes_per_entry() -> int:
+        return 84 * 84 + 4 + 1 + 4 + 1  # frame, step in episode, action, reward, done
+
+    def add(self, actions, rewards, next_obs, dones, autoreset):
+        """One vector step; `autoreset[i]`: env i returned a reset observation, the first entry of a new stack."""
+        p = self.pos
+        self.frames[p] = next_obs[:, -1]
+        self.t[p] = np.where(autoreset, 0, self.t[p - 1] + 1) if self.count else 0
+        self.actions[p], self.rewards[p], self.dones[p] = actions, rewards, dones & ~autoreset
+        self.pos = (p + 1) % self.capacity
+        self.count = min(self.count + 1, self.capacity)
+
+    def sample(self, batch_size: int, rng: np.random.Generator):
+        oldest = (self.pos - self.count) % self.capacity
+        rows, envs = np.empty(0, np.int64), np.empty(0, np.int64)
+        while len(rows) < batch_size:  # rejection: an entry is a transition if it is no reset and its stacks are kept
+            age = rng.integers(0, self.count, size=2 * batch_size)
+            env = rng.integers(0, self.num_envs, size=2 * batch_size)
+            row = (oldest + age) % self.capacity
+            t = self.t[row, env]
+            ok = (t >= 1) & (age >= np.minimum(t, STACK))
+            rows, envs = np.concatenate([rows, row[ok]]), np.concatenate([envs, env[ok]])
+        rows, envs = rows[:batch_size, None], envs[:batch_size, None]
+        t = self.t[rows, envs]
+        back = np.arange(STACK - 1, -1, -1)  # 3, 2, 1, 0 frames back
+        next_obs = self.frames[(rows - np.minimum(back, t)) % self.capacity, envs]
+        obs = self.frames[(rows - 1 - np.minimum(back, t - 1)) % self.capacity, envs]
+        rows, envs = rows[:, 0], envs[:, 0]
+        arrays = (obs, self.actions[rows, envs].astype(np.int64), self.rewards[rows, envs], next_obs,
+                  self.dones[rows, envs].astype(np.float32))
+        return [torch.from_numpy(a).to(self.device, non_blocking=True) for a in arrays]
+
+    def state_dict(self) -> dict:  # tensors sharing the arrays' memory: torch.save writes them without a copy
+        return dict(pos=self.pos, count=self.count, **{k: torch.from_numpy(getattr(self, k)) for k in self.ARRAYS})
+
+    def load_state_dict(self, state: dict):
+        self.pos, self.count = state["pos"], state["count"]
+        for k in self.ARRAYS:
+            np.copyto(getattr(self, k), state[k].numpy())
 
 
-def check_env(env_id: str):
-    """Make the game once to see that it is an Atari game this script can run; returns its action space."""
-    gym.register_envs(ale_py)
-    try:
-        env = gym.make(env_id, frameskip=1)
-    except gym.error.Error as e:
-        fail(f"unknown Atari environment id '{env_id}' ({e}); ids look like BreakoutNoFrameskip-v4 or ALE/Pong-v5.")
-    except TypeError:  # gym.make passed frameskip to an env that has no such argument: not an ALE game
-        fail(f"{env_id} is not an Atari game: use dqn.py for vector observations.")
-    act_space = env.action_space
-    env.close()
-    if not hasattr(env.unwrapped, "ale"):
-        fail(f"{env_id} is not an Atari game: use dqn.py for vector observations.")
-    return act_space
+# ---------------------------------------------------------------- the algorithm's steps
+def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
+    return max(start_e + (end_e - start_e) * t / duration, end_e)
 
 
-def check_memory(args: Args):
-    """Refuse a replay memory the machine cannot hold now, instead of failing hours into the run."""
-    need = args.buffer_size * ReplayBuffer.BYTES_PER_ENTRY
-    try:
-        with open("/proc/meminfo") as f:
-            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration):
-        return  # not Linux: nothing to compare with
-    if need + 1.0e9 > available:  # ~1 GB for torch, the envs and the batches
-        fail(f"--buffer-size {args.buffer_size:,} needs {need / 1e9:.1f} GB of replay memory (+1 GB for the rest), "
-             f"but this machine has {available / 1e9:.1f} GB available: lower --buffer-size "
-             f"(e.g. --buffer-size {max(int((available - 1.5e9) / ReplayBuffer.BYTES_PER_ENTRY), 0):,}).")
+def select_actions(q_network, obs, epsilon: float, n_actions: int, rng: np.random.Generator):
+    explore = rng.random(len(obs)) < epsilon
+    if explore.all():  # while ε is high most steps need no forward pass
+        return rng.integers(n_actions, size=len(obs))
+    actions = q_network.greedy_actions(obs)
+    if explore.any():
+        actions[explore] = rng.integers(n_actions, size=explore.sum())
+    return actions
 
 
-def load_model(path: str) -> dict:
-    if not os.path.isfile(path):
-        fail(f"--model-path {path} {'is a directory' if os.path.isdir(path) else 'does not exist'} "
-             "(a model is saved by --save-model as runs/RUN/EXP_NAME.pt).")
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:
-        fail(f"--model-path {path} is not a readable model file (truncated, corrupted or not a torch file).")
-    if not isinstance(saved, dict) or not {"network", "args", "q_network"} <= saved.keys():
-        fail(f"--model-path {path} is not a model saved by {SCRIPT} --save-model.")
-    if saved["network"] != NETWORK:
-        fail(f"--model-path {path} holds a '{saved['network']}' network, saved by {saved.get('script')}; "
-             f"evaluate it with that script.")
-    return saved
+def td_update(q_network, target_network, optimizer, batch, gamma: float, bf16: bool):
+    obs, actions, rewards, next_obs, dones = batch
+    with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=bf16):  # bf16 math, fp32 weights and Adam
+        with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ⁻
+            td_target = rewards + gamma * target_network(next_obs).float().max(dim=1).values * (1 - dones)
+        q_values = q_network(obs).float().gather(1, actions.unsqueeze(1)).squeeze(1)
+    loss = F.mse_loss(q_values, td_target)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.detach(), q_values.detach()  # tensors: read (a host sync) only when logged
 
 
-# Flags a resumed run may change; every other flag is the algorithm or a shape, fixed by the checkpoint.
-FREE_FLAGS = {"total_timesteps", "cuda", "torch_threads", "capture_video", "save_model", "eval_episodes", "eval_only",
-              "model_path", "checkpoint_frequency", "checkpoint_buffer", "resume", "torch_deterministic"}
+@torch.no_grad()
+def update_target(target_network, q_network, tau: float):
+    """θ⁻ ← τθ + (1−τ)θ⁻ in one fused op over parameters and float buffers (τ = 1 copies exactly)."""
+    pairs = [*zip(target_network.parameters(), q_network.parameters()), *zip(target_network.buffers(), q_network.buffers())]
+    for target, source in pairs:
+        if not target.is_floating_point():  # counters (batch norm's) cannot be averaged: the online one's
+            target.copy_(source)
+    torch._foreach_lerp_(*zip(*[(t, s) for t, s in pairs if t.is_floating_point()]), tau)
 
 
-def load_checkpoint(path: str) -> dict:
-    path = os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
-    if not os.path.isfile(path):
-        fail(f"--resume {path} does not exist (checkpoints are written to runs/RUN/checkpoint.pt).")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception:
-        fail(f"--resume {path} is not a readable checkpoint (truncated or corrupted); "
-             "an interrupted write never replaces the previous checkpoint, so look for another run's.")
-    if not isinstance(checkpoint, dict) or "global_step" not in checkpoint or "script" not in checkpoint:
-        fail(f"--resume {path} is not a checkpoint ({SCRIPT} writes them with --checkpoint-frequency).")
-    if checkpoint["script"] != SCRIPT:
-        fail(f"--resume {path} is a checkpoint of {checkpoint['script']}: resume it with that script.")
-    return checkpoint
-
-
-def resume_args(args: Args, saved: dict, global_step: int) -> Args:
-    """The checkpoint's flags, with the ones a resume may change taken from the command line."""
-    default = Args()
-    for name, value in saved.items():
-        value = tuple(value) if isinstance(value, list) else value
-        if name not in FREE_FLAGS and getattr(args, name) not in (getattr(default, name), value):
-            fail(f"--{name.replace('_', '-')} {getattr(args, name)} differs from the checkpoint's {value}: "
-                 f"a resumed run keeps its algorithm and shapes (leave the flag out).")
-        if name not in FREE_FLAGS or name == "total_timesteps" and args.total_timesteps == default.total_timesteps:
-            setattr(args, name, value)
-    if args.total_timesteps < global_step:
-        fail(f"--total-timesteps {args.total_timesteps} is below the checkpoint's step {global_step}: "
-             "it may only be raised, to extend the run.")
-    return args
-
-
-def save_checkpoint(path: str, state: dict):
-    """Written to a temporary file, synced, then renamed over the old one: a crash at any instant leaves
-    either the previous checkpoint or the new one, never half of one."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-class Interrupt:
-    """Ctrl-C or SIGTERM: finish the current step, checkpoint and exit; a second Ctrl-C exits at once."""
-
-    def __init__(self):
-        self.signum = 0
-        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def restore(self):
-        """The handlers from before, once the run is checkpointed (for callers of main() in one process)."""
-        for sig, handler in self.previous.items():
-            if handler is not None:  # None: a handler not set from Python, which cannot be put back
-                signal.signal(sig, handler)
-
-    def handle(self, signum, frame):
-        if self.signum:
-            os._exit(128 + signum)
-        self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)", flush=True)
-
-
-# ---------------------------------------------------------------- environment
-class VideoRecorder(gym.Wrapper):
-    """Writes episodes 0, 1, 8, 27, ..., 1000, 2000, ... as MP4 files with OpenCV (no moviepy needed)."""
-
-    def __init__(self, env, folder: str):
-        super().__init__(env)
-        self.folder, self.fps, self.episode, self.writer = folder, env.metadata.get("render_fps") or 30, -1, None
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self._close()
-        self.episode += 1
-        k = self.episode
-        if k < 1000 and round(k ** (1 / 3)) ** 3 == k or k % 1000 == 0:
-            os.makedirs(self.folder, exist_ok=True)
-            frame = self.env.render()
-            path = os.path.join(self.folder, f"episode-{k}.mp4")
-            self.writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), self.fps, frame.shape[1::-1])
-            self.writer.write(frame[..., ::-1])
-        return obs, info
-
-    def step(self, action):
-        result = self.env.step(action)
-        if self.writer is not None:
-            self.writer.write(self.env.render()[..., ::-1])  # OpenCV wants BGR
-        return result
-
-    def _close(self):
-        if self.writer is not None:
-            self.writer.release()
-            self.writer = None
-
-    def close(self):
-        self._close()
-        super().close()
+def crossings(global_step: int, num_envs: int, period: int) -> int:
+    """How many multiples of `period` the last step of all envs passed: keeps every frequency in env steps."""
+    return global_step // period - (global_step - num_envs) // period
 
 
 class EpisodicLife(gym.Wrapper):
@@ -316,12 +234,11 @@ class FireReset(gym.Wrapper):
 
 def make_env(env_id: str, idx: int, capture_video: bool, run_name: str):
     def thunk():
+        video = capture_video and idx == 0
         # frameskip=1: AtariPreprocessing skips frames itself (v5 ids skip 4 by default, which would skip twice)
-        if capture_video and idx == 0:
-            env = VideoRecorder(gym.make(env_id, frameskip=1, render_mode="rgb_array"), f"videos/{run_name}")
-        else:
-            env = gym.make(env_id, frameskip=1)
-        env = gym.wrappers.RecordEpisodeStatistics(env)  # on the raw game: the score over all lives, unclipped
+        env = gym.make(env_id, frameskip=1, **({"render_mode": "rgb_array"} if video else {}))
+        # statistics of the raw game: the score over all lives, unclipped
+        env = gym.wrappers.RecordEpisodeStatistics(VideoRecorder(env, f"videos/{run_name}") if video else env)
         # up to 30 no-ops on reset, 4 frames a step with the max of the last two (sprites flicker), 84x84 gray
         env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
         env = EpisodicLife(env)
@@ -333,246 +250,33 @@ def make_env(env_id: str, idx: int, capture_video: bool, run_name: str):
     return thunk
 
 
-def make_envs(args: Args, run_name: str, num_envs: int, capture_video: bool):
-    envs = gym.vector.SyncVectorEnv([make_env(args.env_id, i, capture_video, run_name) for i in range(num_envs)])
-    # The loop below relies on NEXT_STEP autoreset: an ended sub-env is reset on the following step.
+def make_envs(args: Args, run_name: str, num_envs: int):
+    envs = gym.vector.SyncVectorEnv([make_env(args.env_id, i, args.capture_video, run_name) for i in range(num_envs)])
+    # The loop relies on NEXT_STEP autoreset: an ended sub-env is reset on the following step.
     if envs.metadata.get("autoreset_mode") != gym.vector.AutoresetMode.NEXT_STEP:
-        fail(f"the vector env's autoreset mode is {envs.metadata.get('autoreset_mode')}, expected NEXT_STEP.")
+        require(False, f"the vector env's autoreset mode is {envs.metadata.get('autoreset_mode')}, expected NEXT_STEP.")
     return envs
 
 
-# ---------------------------------------------------------------- network
-class QNetwork(nn.Module):
-    """The Nature DQN: three convolutions and a 512-unit layer over a stack of 84x84 frames."""
-
-    def __init__(self, n_actions: int):
-        super().__init__()
-        self.network = nn.Sequential(
-            nn.Conv2d(STACK, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
-            nn.Flatten(),
-            nn.Linear(3136, 512), nn.ReLU(),
-            nn.Linear(512, n_actions),
-        )
-
-    def forward(self, x):
-        # uint8 frames in, scaled here so the replay memory keeps them as bytes; channels-last is the layout
-        # oneDNN's and cuDNN's fastest convolutions use (the network is made channels-last too)
-        return self.network((x / 255.0).contiguous(memory_format=torch.channels_last))
-
-    def greedy_actions(self, obs: np.ndarray) -> np.ndarray:
-        """argmax_a Q(obs, a) for the acting step, as numpy actions for the environments."""
-        with torch.no_grad():
-            return self(torch.from_numpy(obs).to(self.network[0].weight.device)).argmax(dim=1).cpu().numpy()
-
-
-def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
-    return max(start_e + (end_e - start_e) * t / duration, end_e)
-
-
-def crossings(global_step: int, num_envs: int, period: int) -> int:
-    """How many multiples of `period` the last step of all envs passed: keeps every frequency in env steps."""
-    return global_step // period - (global_step - num_envs) // period
-
-
-# ---------------------------------------------------------------- replay buffer
-class ReplayBuffer:
-    """Each frame stored once, each environment's stream in its own column of a ring; stacks rebuilt on sampling.
-
-    Every step, each environment writes one entry: the newest frame of the observation it returned, that
-    observation's step in its episode (0 for a reset observation), and the action, reward and done of the
-    transition that led to it (none for a reset). The stack of entry j is the frames of j-3..j, with those
-    before the episode's start replaced by its first frame: exactly FrameStackObservation's padding.
-    A transition is the pair of entries (j-1, j) of one column where j is not a reset. Reset entries take a
-    slot too, so the memory holds slightly fewer than `size` transitions (one fewer per episode).
-    """
-
-    BYTES_PER_ENTRY = 84 * 84 + 4 + 1 + 4 + 1  # frame, step in episode, action, reward, done
-
-    def __init__(self, size: int, num_envs: int, device: torch.device):
-        self.capacity, self.num_envs, self.device = max(size // num_envs, STACK + 1), num_envs, device
-        self.pos, self.count = 0, 0
-        self.frames = np.zeros((self.capacity, num_envs, 84, 84), dtype=np.uint8)
-        self.t = np.zeros((self.capacity, num_envs), dtype=np.int32)
-        self.actions = np.zeros((self.capacity, num_envs), dtype=np.uint8)  # ALE has at most 18 actions
-        self.rewards = np.zeros((self.capacity, num_envs), dtype=np.float32)
-        self.dones = np.zeros((self.capacity, num_envs), dtype=np.bool_)
-
-    def add(self, actions, rewards, next_obs, dones, real):
-        """One vector step: `real[i]` is False where env i returned a reset observation instead of a transition."""
-        p = self.pos
-        self.frames[p] = next_obs[:, -1]
-        self.t[p] = np.where(real, self.t[p - 1] + 1, 0) if self.count else 0
-        self.actions[p], self.rewards[p], self.dones[p] = actions, rewards, dones & real
-        self.pos = (p + 1) % self.capacity
-        self.count = min(self.count + 1, self.capacity)
-
-    def state_dict(self) -> dict:
-        """The arrays as tensors sharing their memory (torch.save writes them without a copy)."""
-        arrays = dict(frames=self.frames, t=self.t, actions=self.actions, rewards=self.rewards, dones=self.dones)
-        return dict(pos=self.pos, count=self.count, **{k: torch.from_numpy(v) for k, v in arrays.items()})
-
-    def load_state_dict(self, state: dict):
-        self.pos, self.count = state["pos"], state["count"]
-        for name in ("frames", "t", "actions", "rewards", "dones"):
-            np.copyto(getattr(self, name), state[name].numpy())
-
-    def sample(self, batch_size: int, rng: np.random.Generator):
-        oldest = (self.pos - self.count) % self.capacity
-        rows, envs = np.empty(0, np.int64), np.empty(0, np.int64)
-        while len(rows) < batch_size:  # rejection: an entry is a transition if it is no reset and its stacks are kept
-            age = rng.integers(0, self.count, size=2 * batch_size)
-            env = rng.integers(0, self.num_envs, size=2 * batch_size)
-            row = (oldest + age) % self.capacity
-            t = self.t[row, env]
-            ok = (t >= 1) & (age >= np.minimum(t, STACK))
-            rows, envs = np.concatenate([rows, row[ok]]), np.concatenate([envs, env[ok]])
-        rows, envs = rows[:batch_size, None], envs[:batch_size, None]
-        t = self.t[rows, envs]
-        back = np.arange(STACK - 1, -1, -1)  # 3, 2, 1, 0 frames back
-        next_obs = self.frames[(rows - np.minimum(back, t)) % self.capacity, envs]
-        obs = self.frames[(rows - 1 - np.minimum(back, t - 1)) % self.capacity, envs]
-        rows, envs = rows[:, 0], envs[:, 0]
-        arrays = (obs, self.actions[rows, envs].astype(np.int64), self.rewards[rows, envs], next_obs,
-                  self.dones[rows, envs].astype(np.float32))
-        return [torch.from_numpy(a).to(self.device, non_blocking=True) for a in arrays]
-
-
-# ---------------------------------------------------------------- the algorithm's steps
-def select_actions(q_network, obs, epsilon: float, n_actions: int, rng: np.random.Generator):
-    explore = rng.random(len(obs)) < epsilon
-    if explore.all():  # while ε is high most steps need no forward pass
-        return rng.integers(n_actions, size=len(obs))
-    actions = q_network.greedy_actions(obs)
-    if explore.any():
-        actions[explore] = rng.integers(n_actions, size=explore.sum())
-    return actions
-
-
-def td_update(q_network, target_network, optimizer, batch, gamma: float, bf16: bool):
-    obs, actions, rewards, next_obs, dones = batch
-    with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=bf16):  # bf16 math, fp32 weights and Adam
-        with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ⁻
-            td_target = rewards + gamma * target_network(next_obs).float().max(dim=1).values * (1 - dones)
-        q_values = q_network(obs).float().gather(1, actions.unsqueeze(1)).squeeze(1)
-    loss = F.mse_loss(q_values, td_target)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-    return loss.detach(), q_values.detach()  # tensors: read (a host sync) only when logged
-
-
-@torch.no_grad()
-def update_target(target_network, q_network, tau: float):
-    """θ⁻ ← τθ + (1−τ)θ⁻ over all parameters in one fused op; lerp with τ = 1 is an exact copy."""
-    targets, sources = [*target_network.parameters()], [*q_network.parameters()]
-    for target_buffer, buffer in zip(target_network.buffers(), q_network.buffers()):
-        if target_buffer.is_floating_point():  # statistics (e.g. batch norm's) follow the same average
-            targets.append(target_buffer)
-            sources.append(buffer)
-        else:  # counters cannot be averaged: take the online network's
-            target_buffer.copy_(buffer)
-    torch._foreach_lerp_(targets, sources, tau)
-
-
-def evaluate(q_network, args: Args, run_name: str, epsilon: float) -> list[float]:
-    envs = make_envs(args, f"{run_name}-eval", 1, args.capture_video)
+def evaluate(q_network, args: Args, run_name: str) -> list[float]:
+    envs = make_envs(args, f"{run_name}-eval", 1)
     rng = np.random.default_rng(args.seed + 100)  # evaluation draws apart from training's
     obs, _ = envs.reset(seed=args.seed + 100)
     returns = []
     while len(returns) < args.eval_episodes:
-        actions = select_actions(q_network, obs, epsilon, envs.single_action_space.n, rng)
-        obs, _, _, _, infos = envs.step(actions)
+        obs, _, _, _, infos = envs.step(select_actions(q_network, obs, args.end_e, envs.single_action_space.n, rng))
         if "episode" in infos:
             returns += infos["episode"]["r"][infos["_episode"]].tolist()
     envs.close()
-    return returns[: args.eval_episodes]
+    returns = returns[: args.eval_episodes]
+    print(f"eval on {args.env_id}: mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} over {len(returns)} "
+          f"episodes: {[round(r, 2) for r in returns]}")
+    return returns
 
 
-# ---------------------------------------------------------------- logging and progress
-class Logger:
-    """TensorBoard scalars with CleanRL's tags, plus one progress line on the console."""
-
-    def __init__(self, args: Args, run_name: str, start_step: int = 0, recent_returns=()):
-        # a resumed run drops what the old run logged after its checkpoint: one continuous step axis
-        self.writer = SummaryWriter(f"runs/{run_name}", purge_step=start_step + 1 if start_step else None)
-        if not start_step:  # a resumed run has them already
-            table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-            hp = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(args).items()}
-            for summary in hparams(hp, {"charts/episodic_return": float("nan"), "eval/episodic_return": float("nan")}):
-                self.writer.file_writer.add_summary(summary)
-        self.total, self.tty, self.start_step = args.total_timesteps, sys.stdout.isatty(), start_step
-        self.start_time = self.last_print = time.time()
-        self.next_report, self.last_step = start_step / self.total + 0.1, start_step
-        self.recent_returns = deque(recent_returns, maxlen=20)
-
-    def episodes(self, infos, global_step: int):
-        for r, length in zip(infos["episode"]["r"][infos["_episode"]], infos["episode"]["l"][infos["_episode"]]):
-            self.writer.add_scalar("charts/episodic_return", r, global_step)
-            self.writer.add_scalar("charts/episodic_length", length, global_step)
-            self.recent_returns.append(float(r))
-
-    def sps(self, global_step: int) -> float:
-        return (global_step - self.start_step) / (time.time() - self.start_time)
-
-    def step(self, global_step: int, epsilon: float, loss, q_values):
-        sps = self.sps(global_step)
-        self.writer.add_scalar("charts/SPS", sps, global_step)
-        self.writer.add_scalar("charts/epsilon", epsilon, global_step)
-        if loss is not None:
-            self.writer.add_scalar("losses/td_loss", loss.item(), global_step)
-            self.writer.add_scalar("losses/q_values", q_values.mean().item(), global_step)
-        self.progress(global_step, sps)
-
-    def progress(self, global_step: int, sps: float, final: bool = False):
-        now = time.time()
-        if self.tty:  # redraw one line in place, twice a second
-            if now - self.last_print < 0.5 and not final:
-                return
-        elif global_step < self.next_report * self.total and not final:  # a plain line every 10% otherwise
-            return
-        if final and global_step == self.last_step and not self.tty:
-            return
-        self.next_report, self.last_print, self.last_step = global_step / self.total + 0.1, now, global_step
-        mean = f"{np.mean(self.recent_returns):9.2f}" if self.recent_returns else "        -"
-        eta = (self.total - global_step) / max(sps, 1e-9)
-        line = (f"step {global_step:>{len(f'{self.total:,}')},}/{self.total:,} {100 * global_step / self.total:5.1f}%"
-                f" | {sps:6,.0f} SPS | mean return (last 20) {mean} | ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}")
-        print(("\r" + line + ("\n" if final else "")) if self.tty else line, end="" if self.tty else "\n", flush=True)
-
-    def close(self):
-        self.writer.close()
-
-
-def restore(checkpoint: dict, q_network, target_network, optimizer, replay_buffer, rng) -> list[float]:
-    """Puts a checkpoint's weights, optimizer, memory and random states back; returns its recent returns."""
-    q_network.load_state_dict(checkpoint["q_network"])
-    target_network.load_state_dict(checkpoint["target_network"])
-    optimizer.load_state_dict(checkpoint["optimizer"])
-    if checkpoint["replay_buffer"] is not None:
-        replay_buffer.load_state_dict(checkpoint["replay_buffer"])
-    rng.bit_generator.state = checkpoint["rng"]
-    random.setstate(checkpoint["python_rng"])
-    torch.set_rng_state(checkpoint["torch_rng"])
-    if checkpoint["cuda_rng"]:
-        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
-    return checkpoint["recent_returns"]
-
-
-# ---------------------------------------------------------------- main
+# ---------------------------------------------------------------- main: set up, then the training loop
 def main(args: Args):
-    check_args(args)
-    checkpoint = load_checkpoint(args.resume) if args.resume and not args.eval_only else None
-    if checkpoint is not None:
-        args = resume_args(args, checkpoint["args"], checkpoint["global_step"])
-    saved = load_model(args.model_path) if args.eval_only else None
-    if saved is not None:  # evaluate on the environment the model was trained on
-        args.env_id = saved["args"]["env_id"]
-    act_space = check_env(args.env_id)
-    if not args.eval_only:
-        check_memory(args)
+    act_space, checkpoint, model = check_and_load(args)  # every input, before anything is made
     run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
     random.seed(args.seed)
@@ -585,100 +289,311 @@ def main(args: Args):
     rng = np.random.default_rng(args.seed)  # exploration and minibatch sampling
 
     q_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
-    if saved is not None:
-        q_network.load_state_dict(saved["q_network"])
-        returns = evaluate(q_network, args, run_name, args.end_e)
-        print(f"eval of {args.model_path} on {args.env_id}: mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} "
-              f"over {len(returns)} episodes: {[round(r, 2) for r in returns]}")
-        return dict(q_network=q_network, eval_returns=returns)
-
-    envs = make_envs(args, run_name, args.num_envs, args.capture_video)
+    if model is not None:
+        q_network.load_state_dict(model["q_network"])
+        return dict(q_network=q_network, eval_returns=evaluate(q_network, args, run_name))
+    envs = make_envs(args, run_name, args.num_envs)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=device.type in ("cpu", "cuda"))
     target_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, args.num_envs, device)
-    # the ε schedule keeps the run's first length when a resume extends it
-    exploration_steps = args.exploration_fraction * args.total_timesteps
-    global_step, recent_returns, learning_starts = 0, (), args.learning_starts
+    parts = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer)
+    global_step, exploration_steps, learning_starts = 0, args.exploration_fraction * args.total_timesteps, args.learning_starts
+    recent_returns = deque(maxlen=20)  # for the progress line
     if checkpoint is not None:
-        global_step, exploration_steps = checkpoint["global_step"], checkpoint["exploration_steps"]
-        recent_returns = restore(checkpoint, q_network, target_network, optimizer, replay_buffer, rng)
-        if checkpoint["replay_buffer"] is None:  # resumed with an empty memory: fill it again first
-            learning_starts = global_step + args.learning_starts
+        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, recent_returns, args)
     checkpoint = None  # let the memory-mapped file go
+    writer, start = open_log(args, run_name, global_step, device), (time.time(), global_step)
 
-    logger = Logger(args, run_name, global_step, recent_returns)
-    print(f"{SCRIPT}: run {run_name} on {device}{f', resumed at step {global_step:,}' if global_step else ''}; "
-          f"logs in runs/{run_name} (tensorboard --logdir runs)")
-    interrupt = Interrupt()
+    def save():
+        save_checkpoint(f"runs/{run_name}/checkpoint.pt", parts, args, run_name=run_name, global_step=global_step,
+                        exploration_steps=exploration_steps, recent_returns=list(recent_returns), rng=rng)
 
-    def write_checkpoint():
-        state = dict(script=SCRIPT, network=NETWORK, args=asdict(args), run_name=run_name, global_step=global_step,
-                     exploration_steps=exploration_steps, q_network=q_network.state_dict(),
-                     target_network=target_network.state_dict(), optimizer=optimizer.state_dict(),
-                     recent_returns=list(logger.recent_returns), rng=rng.bit_generator.state,
-                     python_rng=random.getstate(), torch_rng=torch.get_rng_state(),
-                     cuda_rng=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-                     replay_buffer=replay_buffer.state_dict() if args.checkpoint_buffer else None)
-        save_checkpoint(f"runs/{run_name}/checkpoint.pt", state)
+    with Interrupt() as interrupt:
+        obs, _ = envs.reset(seed=args.seed + global_step)  # a resume starts new episodes, seeded apart
+        autoreset = np.zeros(args.num_envs, dtype=bool)  # which sub-envs reset on this step instead of acting
+        replay_buffer.add(np.zeros(args.num_envs), np.zeros(args.num_envs), obs, autoreset, ~autoreset)  # first frames
+        loss = q_values = None
+        for global_step in range(global_step + args.num_envs, args.total_timesteps + args.num_envs, args.num_envs):
+            epsilon = linear_schedule(args.start_e, args.end_e, exploration_steps, global_step)
+            actions = select_actions(q_network, obs, epsilon, act_space.n, rng)
+            next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+            # A sub-env that ended last step was reset by this one (final obs -> reset obs): not a transition.
+            # Truncated episodes keep done=False so their last transition bootstraps; terminated ones do not.
+            replay_buffer.add(actions, rewards, next_obs, terminations, autoreset)  # a reset starts a new stack
+            autoreset, obs = terminations | truncations, next_obs
+            if "episode" in infos:
+                log_episodes(writer, infos, global_step, recent_returns)
 
-    # New episodes on a resume (an env's state is not checkpointed), seeded apart from the first ones.
-    obs, _ = envs.reset(seed=args.seed + global_step)
-    autoreset = np.zeros(args.num_envs, dtype=bool)  # which sub-envs reset on this step instead of acting
-    replay_buffer.add(np.zeros(args.num_envs), np.zeros(args.num_envs), obs, autoreset, real=autoreset)  # first frames
-    loss = q_values = None
-    num_iterations = -(-args.total_timesteps // args.num_envs)
-    for iteration in range(global_step // args.num_envs + 1, num_iterations + 1):
-        global_step = iteration * args.num_envs
-        epsilon = linear_schedule(args.start_e, args.end_e, exploration_steps, global_step)
-        actions = select_actions(q_network, obs, epsilon, act_space.n, rng)
-        next_obs, rewards, terminations, truncations, infos = envs.step(actions)
-        # A sub-env that ended last step was reset by this one (final obs -> reset obs): not a transition.
-        # Truncated episodes keep done=False so their last transition bootstraps; terminated ones do not.
-        real = ~autoreset
-        replay_buffer.add(actions, rewards, next_obs, terminations, real)  # a reset starts a new stack
-        autoreset = terminations | truncations
-        obs = next_obs
-        if "episode" in infos:
-            logger.episodes(infos, global_step)
-
-        if global_step > learning_starts:
-            for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
-                loss, q_values = td_update(q_network, target_network, optimizer,
-                                           replay_buffer.sample(args.batch_size, rng), args.gamma, args.bf16)
-            if crossings(global_step, args.num_envs, args.target_network_frequency):
-                update_target(target_network, q_network, args.tau)
-        if crossings(global_step, args.num_envs, 100):
-            logger.step(global_step, epsilon, loss, q_values)
-        if args.checkpoint_frequency and crossings(global_step, args.num_envs, args.checkpoint_frequency):
-            write_checkpoint()
-        if interrupt.signum:
-            break
-    if args.checkpoint_frequency or interrupt.signum:
-        write_checkpoint()
-    interrupt.restore()
-    logger.progress(global_step, logger.sps(global_step), final=True)
+            if global_step > learning_starts:
+                for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
+                    batch = replay_buffer.sample(args.batch_size, rng)
+                    loss, q_values = td_update(q_network, target_network, optimizer, batch, args.gamma, args.bf16)
+                for _ in range(crossings(global_step, args.num_envs, args.target_network_frequency)):
+                    update_target(target_network, q_network, args.tau)
+            if crossings(global_step, args.num_envs, 100):
+                log_step(writer, args, global_step, start, recent_returns, epsilon, loss, q_values)
+            if args.checkpoint_frequency and crossings(global_step, args.num_envs, args.checkpoint_frequency):
+                save()
+            if interrupt.signum:
+                break
+        if args.checkpoint_frequency or interrupt.signum:
+            save()
+    log_step(writer, args, global_step, start, recent_returns)
     envs.close()
     if interrupt.signum:
-        logger.close()
+        writer.close()
         print(f"checkpoint written at step {global_step:,}; resume with: "
               f"python {SCRIPT} --resume runs/{run_name}/checkpoint.pt", flush=True)
         raise SystemExit(128 + interrupt.signum)
-
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.pt"
-        torch.save({"script": SCRIPT, "network": NETWORK, "args": asdict(args),
-                    "q_network": q_network.state_dict()}, model_path)
-        print(f"model saved to {model_path}")
-        returns = evaluate(q_network, args, run_name, args.end_e)
-        for idx, episodic_return in enumerate(returns):
-            logger.writer.add_scalar("eval/episodic_return", episodic_return, idx)
-        print(f"eval: mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} over {len(returns)} episodes")
-    logger.close()
-    # what was trained, for tests and notebooks that call main() directly
-    return dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer,
-                run_name=run_name)
+        save_model(q_network, args, run_name, writer)
+    writer.close()
+    return dict(run_name=run_name, **parts)  # what was trained, for tests and notebooks that call main()
+
+
+# ---------------------------------------------------------------- plumbing: checks, loading, checkpoints, logs, video
+def require(condition, message: str):
+    if not condition:
+        raise SystemExit(f"{SCRIPT}: error: {message}")
+
+
+CHECKS = [  # (flags, holds when the value is valid, what the value must be)
+    ("total_timesteps num_envs buffer_size batch_size target_network_frequency train_frequency eval_episodes",
+     lambda v: v > 0, "a positive integer"),
+    ("checkpoint_frequency", lambda v: v >= 0, "0 (no checkpoints) or more"),
+    ("torch_threads", lambda v: v >= 0, "0 (torch's default) or more"),
+    ("learning_rate", lambda v: 0 < v < float("inf"), "a positive number"),  # written so that nan fails too
+    ("seed", lambda v: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
+    ("exploration_fraction tau", lambda v: 0 < v <= 1, "in (0, 1]"),
+    ("gamma start_e end_e", lambda v: 0 <= v <= 1, "in [0, 1]"),
+]
+
+
+def check_and_load(args: Args):
+    """One sentence for every bad input, before anything is made; returns the env's spaces and the checkpoint
+    (--resume) or model (--eval-only) to start from."""
+    for names, valid, phrase in CHECKS:
+        for name in names.split():
+            require(valid(getattr(args, name)), f"--{name.replace('_', '-')} must be {phrase}, got {getattr(args, name)}.")
+    require(args.batch_size <= args.buffer_size,
+            f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size}).")
+    require(args.learning_starts >= args.batch_size, f"--learning-starts ({args.learning_starts}) must be at least "
+            f"--batch-size ({args.batch_size}), so that the first minibatch can be sampled.")
+    require(args.model_path or not args.eval_only, "--eval-only needs --model-path PATH, a model saved by --save-model.")
+    checkpoint = check_resume(args, load(args.resume, "--resume")) if args.resume and not args.eval_only else None
+    model = load(args.model_path, "--model-path") if args.eval_only else None
+    if model is not None:  # evaluate on the environment the model was trained on
+        args.env_id = model["args"]["env_id"]
+    act_space = check_env(args.env_id)
+    if model is None:
+        check_memory(args.buffer_size, ReplayBuffer.bytes_per_entry())
+    return act_space, checkpoint, model
+
+
+def check_env(env_id: str):
+    """Make the game once to see that it is an Atari game this script can run; returns its action space."""
+    try:
+        env = gym.make(env_id, frameskip=1)
+    except gym.error.Error as e:
+        require(False, f"unknown Atari environment id '{env_id}' ({e}); ids look like BreakoutNoFrameskip-v4 or ALE/Pong-v5.")
+    except TypeError:  # gym.make passed frameskip to an env that has no such argument: not an ALE game
+        require(False, f"{env_id} is not an Atari game: use dqn.py for vector observations.")
+    env.close()
+    require(hasattr(env.unwrapped, "ale"), f"{env_id} is not an Atari game: use dqn.py for vector observations.")
+    return env.action_space
+
+
+def check_memory(buffer_size: int, bytes_per_entry: int):
+    """Refuse a replay memory the machine cannot hold now, instead of failing (or swapping) later in the run."""
+    try:
+        with open("/proc/meminfo") as f:
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration):
+        return  # not Linux: nothing to compare with
+    need = buffer_size * bytes_per_entry  # and ~1 GB for torch, the envs and the batches
+    require(need + 1.0e9 <= available, f"--buffer-size {buffer_size:,} needs {need / 1e9:.1f} GB of replay memory "
+            f"(+1 GB for the rest), but this machine has {available / 1e9:.1f} GB available: lower --buffer-size "
+            f"(e.g. --buffer-size {max(int((available - 1.5e9) / bytes_per_entry), 0)}).")
+
+
+def load(path: str, flag: str) -> dict:
+    """A model (--model-path) or a checkpoint (--resume, which takes its run directory too) of this script.
+    A checkpoint holds a model, so --eval-only takes one as well."""
+    resume, what = flag == "--resume", "checkpoint" if flag == "--resume" else "model"
+    path = os.path.join(path, "checkpoint.pt") if resume and os.path.isdir(path) else path
+    require(os.path.isfile(path), f"{flag} {path} {'is a directory' if os.path.isdir(path) else 'does not exist'} "
+            f"({what}s are written to runs/RUN/{'checkpoint.pt' if resume else 'EXP_NAME.pt by --save-model'}).")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:
+        saved = require(False, f"{flag} {path} is not a readable {what} file (truncated, corrupted or not a torch file).")
+    require(isinstance(saved, dict) and {"script", "network", "args", "q_network"} <= saved.keys(),
+            f"{flag} {path} is not a {what} saved by {SCRIPT}.")
+    require(saved["script"] == SCRIPT if resume else saved["network"] == NETWORK, f"{flag} {path} is a {what} saved "
+            f"by {saved['script']}: {'resume' if resume else 'evaluate'} it with that script.")
+    return saved
+
+
+# On a resume these flags come from the command line, --total-timesteps defaults to the checkpoint's (and may be
+# raised), and every other flag is the algorithm or a shape, fixed by the checkpoint.
+RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_episodes", "eval_only", "model_path",
+             "checkpoint_frequency", "checkpoint_buffer", "resume", "torch_deterministic"}
+
+
+def parse_args(argv=None) -> Args:
+    """The command line; on --resume the checkpoint's flags are the defaults, so what is typed is what differs."""
+    args = tyro.cli(Args, args=argv)
+    if args.resume and not args.eval_only:
+        saved = load(args.resume, "--resume")["args"]
+        args = tyro.cli(Args, args=argv, default=Args(**{**saved, **{k: getattr(args, k) for k in RUN_FLAGS}}))
+    return args
+
+
+def check_resume(args: Args, checkpoint: dict) -> dict:
+    for name, value in checkpoint["args"].items():
+        require(name in RUN_FLAGS | {"total_timesteps"} or getattr(args, name) == value,
+                f"--{name.replace('_', '-')} {getattr(args, name)} differs from the checkpoint's {value}: "
+                "a resumed run keeps its algorithm and shapes (leave the flag out).")
+    require(args.total_timesteps >= checkpoint["global_step"], f"--total-timesteps {args.total_timesteps} is below "
+            f"the checkpoint's step {checkpoint['global_step']}: it may only be raised, to extend the run.")
+    return checkpoint
+
+
+def save_checkpoint(path: str, parts: dict, args: Args, rng: np.random.Generator, **counters):
+    """To a temporary file, synced, then renamed over the old one: a crash at any instant leaves the previous
+    checkpoint or the new one, never half of one."""
+    state = {name: part.state_dict() for name, part in parts.items() if name != "replay_buffer" or args.checkpoint_buffer}
+    state.update(counters, script=SCRIPT, network=NETWORK, args=asdict(args), rng=rng.bit_generator.state,
+                 python_rng=random.getstate(), torch_rng=torch.get_rng_state(),
+                 cuda_rng=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [])
+    with open(f"{path}.tmp", "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(f"{path}.tmp", path)
+
+
+def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_returns: deque, args: Args):
+    """Puts a checkpoint's weights, optimizer, memory (if it has one) and random states back; returns the step, the
+    ε schedule's length (a resume that extends the run keeps it) and the step learning starts at."""
+    for name, part in parts.items():
+        if name in checkpoint:
+            part.load_state_dict(checkpoint[name])
+    rng.bit_generator.state = checkpoint["rng"]
+    random.setstate(checkpoint["python_rng"])
+    torch.set_rng_state(checkpoint["torch_rng"])
+    if checkpoint["cuda_rng"]:
+        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
+    recent_returns.extend(checkpoint["recent_returns"])
+    step = checkpoint["global_step"]  # without its memory a resumed run fills it again before learning
+    return step, checkpoint["exploration_steps"], args.learning_starts + step * ("replay_buffer" not in checkpoint)
+
+
+class Interrupt:
+    """Ctrl-C or SIGTERM: finish the step, checkpoint, exit; a second one exits at once. Leaving the block, however
+    it is left, puts the handlers from before back."""
+    signum = 0
+
+    def __enter__(self):
+        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)  # None: not set from Python
+
+    def handle(self, signum, frame):
+        if self.signum:
+            os._exit(128 + signum)
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)", flush=True)
+
+
+def open_log(args: Args, run_name: str, start_step: int, device) -> SummaryWriter:
+    # a resumed run drops what the old run logged after its checkpoint: one continuous step axis
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=start_step + 1 if start_step else None)
+    if not start_step:  # a resumed run has them already
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+        hp = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(args).items()}
+        for summary in hparams(hp, {"charts/episodic_return": float("nan"), "eval/episodic_return": float("nan")}):
+            writer.file_writer.add_summary(summary)
+    print(f"{SCRIPT}: run {run_name} on {device}{f', resumed at step {start_step:,}' if start_step else ''}; "
+          f"logs in runs/{run_name} (tensorboard --logdir runs)", flush=True)
+    return writer
+
+
+def log_episodes(writer, infos: dict, global_step: int, recent_returns: deque):
+    ended = infos["_episode"]
+    for episodic_return, length in zip(infos["episode"]["r"][ended], infos["episode"]["l"][ended]):
+        writer.add_scalar("charts/episodic_return", episodic_return, global_step)
+        writer.add_scalar("charts/episodic_length", length, global_step)
+        recent_returns.append(float(episodic_return))
+
+
+def log_step(writer, args: Args, global_step: int, start: tuple, recent_returns, epsilon=None, loss=None, q_values=None):
+    """Every 100 steps CleanRL's scalars and the progress line: redrawn in place every 0.1% of the run on a
+    terminal, a new line every 10% in a log file. Without epsilon: the run's last progress line."""
+    sps = (global_step - start[1]) / max(time.time() - start[0], 1e-9)
+    total, tty, final = args.total_timesteps, sys.stdout.isatty(), epsilon is None
+    if not final:
+        writer.add_scalar("charts/SPS", sps, global_step)
+        writer.add_scalar("charts/epsilon", epsilon, global_step)
+        if loss is not None:
+            writer.add_scalar("losses/td_loss", loss.item(), global_step)
+            writer.add_scalar("losses/q_values", q_values.mean().item(), global_step)
+        per = 1000 if tty else 10
+        if global_step >= total or per * global_step // total == per * (global_step - 100) // total:
+            return  # the 100% line is the final one
+    mean = f"{np.mean(recent_returns):9.2f}" if recent_returns else "        -"
+    eta = time.strftime("%H:%M:%S", time.gmtime((total - global_step) / max(sps, 1e-9)))
+    line = (f"step {global_step:>{len(f'{total:,}')},}/{total:,} {100 * global_step / total:5.1f}% | {sps:6,.0f} SPS"
+            f" | mean return (last 20) {mean} | ETA {eta}")
+    print("\r" + line if tty else line, end="\n" if final or not tty else "", flush=True)
+
+
+def save_model(q_network, args: Args, run_name: str, writer):
+    model_path = f"runs/{run_name}/{args.exp_name}.pt"
+    torch.save(dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), model_path)
+    print(f"model saved to {model_path}")
+    for idx, episodic_return in enumerate(evaluate(q_network, args, run_name)):
+        writer.add_scalar("eval/episodic_return", episodic_return, idx)
+
+
+class VideoRecorder(gym.Wrapper):
+    """Writes episodes 0, 1, 8, 27, ..., 1000, 2000, ... (gymnasium's capped cubic schedule) to MP4 files with
+    OpenCV, as gymnasium's RecordVideo would with moviepy."""
+
+    def __init__(self, env, folder: str):
+        super().__init__(env)
+        self.folder, self.episode, self.video = folder, -1, None
+
+    def reset(self, **kwargs):
+        result = self.env.reset(**kwargs)
+        self.close(episode_only=True)
+        self.episode += 1
+        k = self.episode
+        if round(k ** (1 / 3)) ** 3 == k if k < 1000 else k % 1000 == 0:
+            os.makedirs(self.folder, exist_ok=True)
+            self.video = cv2.VideoWriter(os.path.join(self.folder, f"episode-{k}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
+                                         self.env.metadata.get("render_fps") or 30, self.env.render().shape[1::-1])
+        return self.write(result)
+
+    def step(self, action):
+        return self.write(self.env.step(action))
+
+    def write(self, result):
+        if self.video is not None:
+            self.video.write(self.env.render()[..., ::-1])  # OpenCV wants BGR
+        return result
+
+    def close(self, episode_only=False):
+        if self.video is not None:
+            self.video.release()
+            self.video = None
+        if not episode_only:
+            super().close()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_args())

@@ -8,8 +8,9 @@ scripts name them), reads charts/episodic_return with tensorboard's event reader
 environment and experiment, and writes for each environment two PNGs: the mean over seeds of the
 return (each seed smoothed over 20 episodes) with the seeds' min-max band, against environment
 steps ({env}_steps.png) and against wall-clock time ({env}_time.png). results.md gets a markdown
-table of the final return: mean ± std over seeds of each run's mean of its last 20 episodes, beside
-CleanRL's published figures where there are some.
+table of the final return: mean ± std over seeds of each run's mean of its last 20 episodes, and, on
+the rows of this project's dqn.py and dqn_atari.py, CleanRL's published figure for its script of the
+same name (none beside variants such as dqn_polyak, whose algorithm CleanRL did not publish).
 """
 import argparse
 import collections
@@ -23,9 +24,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
-# CleanRL's published results (3 seeds; dqn.py at 500k steps, dqn_atari.py at 10M)
-CLEANRL = {"CartPole-v1": "488.69 ± 16.11", "Acrobot-v1": "-91.54 ± 7.20", "MountainCar-v0": "-194.95 ± 8.48",
-           "BreakoutNoFrameskip-v4": "366.9 ± 39.9 (10M steps)", "PongNoFrameskip-v4": "20.25 ± 0.41 (10M steps)"}
+# CleanRL's published results (3 seeds; dqn.py at 500k steps, dqn_atari.py at 10M), by (env, experiment name)
+CLEANRL = {("CartPole-v1", "dqn"): "488.69 ± 16.11", ("Acrobot-v1", "dqn"): "-91.54 ± 7.20",
+           ("MountainCar-v0", "dqn"): "-194.95 ± 8.48",
+           ("BreakoutNoFrameskip-v4", "dqn_atari"): "366.9 ± 39.9 (10M steps)",
+           ("PongNoFrameskip-v4", "dqn_atari"): "20.25 ± 0.41 (10M steps)"}
 RUN = re.compile(r"^(?P<env>.+)__(?P<exp>[^_].*?)__(?P<seed>\d+)__(?P<time>\d+)$")
 
 
@@ -95,7 +98,7 @@ def main():
         if (opts.envs and env_id not in opts.envs) or (opts.exps and exp_name not in opts.exps):
             continue
         data[env_id][exp_name][seed] = episodes(run_dir)
-    rows = [f"| env | script | seeds | final return (mean ± std of last-{opts.last} means) | CleanRL dqn (published) |",
+    rows = [f"| env | script | seeds | final return (mean ± std of last-{opts.last} means) | CleanRL (published) |",
             "|---|---|---|---|---|"]
     for env_id in sorted(data):
         for axis in ("steps", "time"):
@@ -103,7 +106,7 @@ def main():
         for exp_name, runs in sorted(data[env_id].items()):
             finals = [r[-opts.last:].mean() for _, (_, _, r) in sorted(runs.items()) if len(r)]
             rows.append(f"| {env_id} | {exp_name} | {' '.join(map(str, sorted(runs)))} | "
-                        f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {CLEANRL.get(env_id, '')} |")
+                        f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {CLEANRL.get((env_id, exp_name), '')} |")
     table = "\n".join(rows) + "\n"
     with open(os.path.join(opts.out, "results.md"), "w") as f:
         f.write(table)

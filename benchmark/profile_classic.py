@@ -64,7 +64,7 @@ def main():
     rng = np.random.default_rng(0)
     for _ in range(100):
         memory.add(rng.standard_normal((100, 4), np.float32), rng.integers(2, size=100), np.ones(100, np.float32),
-                   rng.standard_normal((100, 4), np.float32), np.zeros(100, np.float32))
+                   rng.standard_normal((100, 4), np.float32), np.zeros(100, np.float32), np.zeros(100, bool))
     batch = memory.sample(args.batch_size, rng)
     print(f"replay sample of {args.batch_size}:                            {per_call(lambda: memory.sample(128, rng)):7.1f} µs")
     for name, kwargs in (("Adam", {}), ("Adam(foreach=True)", {"foreach": True}), ("Adam(fused=True), dqn.py", {"fused": True})):
@@ -93,7 +93,7 @@ def main():
         with torch.no_grad():
             return q(torch.from_numpy(obs)).argmax(dim=1).numpy()
 
-    envs = dqn.make_envs(args, "profile", 1, False)
+    envs = dqn.make_envs(args, "profile", 1)
     optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, fused=True)
     obs, _ = envs.reset(seed=1)
     autoreset = np.zeros(1, dtype=bool)
@@ -107,10 +107,7 @@ def main():
                 t1 = time.perf_counter()
                 next_obs, rewards, terminations, truncations, infos = envs.step(actions)
                 t2 = time.perf_counter()
-                transition = obs, actions, rewards, next_obs, terminations
-                if autoreset.any():  # as dqn.py: the reset step is not stored
-                    transition = [x[~autoreset] for x in transition]
-                memory.add(*transition)
+                memory.add(obs, actions, rewards, next_obs, terminations, autoreset)  # as dqn.py: reset steps left out
                 autoreset, obs = terminations | truncations, next_obs
                 t3 = time.perf_counter()
                 if step % 10 == 0:

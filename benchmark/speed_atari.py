@@ -21,8 +21,6 @@ import time
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# CleanRL's dqn_atari.py on this project's machine (shared/REFERENCE.md): Breakout, once learning has started
-REFERENCE = {"CleanRL dqn_atari.py, 1 thread": 43, "CleanRL dqn_atari.py, 2 threads (its best here)": 60}
 
 FILL = """
 import resource, sys, time
@@ -36,7 +34,7 @@ rng = np.random.default_rng(0)
 frame = rng.integers(0, 255, (1, 4, 84, 84), dtype=np.uint8)
 start = time.time()
 for i in range(1_000_000):
-    buffer.add(np.zeros(1), np.zeros(1), frame, np.zeros(1, bool), real=np.array([i % 1000 != 0]))
+    buffer.add(np.zeros(1), np.zeros(1), frame, np.zeros(1, bool), np.array([i % 1000 == 0]))
 dqn_atari.td_update(q, t, opt, buffer.sample(32, rng), 0.99, False)
 print(f"{{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f}} {{buffer.frames.nbytes / 1e9:.2f}} {{time.time() - start:.0f}}")
 """
@@ -86,8 +84,6 @@ def main():
                                                                                     "speed_atari", str(i)))
             print(f"dqn_atari.py {config or '(defaults)':<26} SPS before learning {before:6.0f} | "
                   f"once learning {after:6.1f} | peak RSS {rss:.2f} GB (buffer {opts.buffer_size:,})", flush=True)
-        for name, sps in REFERENCE.items():
-            print(f"reference, {name}: {sps} SPS once learning")
     start = time.time()
     out = subprocess.run([sys.executable, "-c", FILL.format(root=ROOT)], capture_output=True, text=True, check=True)
     rss, frames, _ = out.stdout.split()

@@ -19,8 +19,6 @@ import time
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Measured on this project's 2-core machine with one thread (shared/REFERENCE.md): CartPole-v1 defaults, 500k steps
-REFERENCE = {"CleanRL dqn.py": (209, 2444), "Stable-Baselines3 DQN": (337, 1484)}
 
 
 def last_returns(run_dir: str, n: int = 20) -> list[float]:
@@ -61,10 +59,6 @@ def main():
     n = len(results)
     print(f"{opts.script} mean over {n} seeds: {sum(r[0] for r in results) / n:.1f} s, "
           f"{sum(r[1] for r in results) / n:,.0f} SPS, last-20 return {sum(r[2] for r in results) / n:.2f}")
-    if not opts.extra:
-        for name, (wall, sps) in REFERENCE.items():
-            print(f"reference, {name} (same run, same machine): {wall} s, {sps:,} SPS "
-                  f"-> {opts.script} is {wall / (sum(r[0] for r in results) / n):.2f}x faster")
 
 
 if __name__ == "__main__":

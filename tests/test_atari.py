@@ -5,7 +5,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-import tyro
 from helpers import run_dirs, run_script, scalars
 
 import dqn_atari
@@ -13,7 +12,6 @@ import dqn_atari
 
 # ---------------------------------------------------------------- the preprocessing pipeline
 def test_pipeline_shapes_and_episodic_life():
-    gym.register_envs(dqn_atari.ale_py)
     env = dqn_atari.make_env("BreakoutNoFrameskip-v4", 0, False, "test")()
     obs, _ = env.reset(seed=3)
     assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
@@ -95,14 +93,14 @@ def test_replay_rebuilds_exactly_the_stacks_the_agent_saw(num_envs):
     rng = np.random.default_rng(0)
     obs, _ = envs.reset(seed=10)
     autoreset = np.zeros(num_envs, dtype=bool)
-    buffer.add(np.zeros(num_envs), np.zeros(num_envs), obs, autoreset, real=autoreset)
+    buffer.add(np.zeros(num_envs), np.zeros(num_envs), obs, autoreset, ~autoreset)  # as dqn_atari.py's main does
     truth, history = {}, [[(None, 0)] for _ in range(num_envs)]  # per env: (transition key or None, step in episode)
     kinds = {"termination": 0, "life loss": 0, "truncation": 0, "padded start": 0}
     for step in range(400):
         actions = rng.integers(4, size=num_envs)
         next_obs, rewards, terminations, truncations, _ = envs.step(actions)
         real = ~autoreset
-        buffer.add(actions, rewards, next_obs, terminations, real)  # as dqn_atari.py's loop does
+        buffer.add(actions, rewards, next_obs, terminations, autoreset)  # as dqn_atari.py's loop does
         for i in range(num_envs):
             key = next_obs[i].tobytes() if real[i] else None
             history[i].append((key, history[i][-1][1] + 1 if real[i] else 0))
@@ -142,7 +140,7 @@ def _game_length(frame):
 # ---------------------------------------------------------------- checks before anything is allocated
 def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    args = tyro.cli(dqn_atari.Args, args=["--buffer-size", "100000000"])  # 706 GB
+    args = dqn_atari.parse_args(["--buffer-size", "100000000"])  # 706 GB
     with pytest.raises(SystemExit) as exit_info:
         dqn_atari.main(args)
     text = str(exit_info.value.code)
@@ -157,19 +155,24 @@ def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
     (["--eval-only", "--model-path", "missing.pt"], "--model-path missing.pt does not exist"),
     (["--learning-rate", "nan"], "--learning-rate must be a positive number"),
     (["--seed", "-3"], "--seed must be in [0, 2**32 - 1]"),
+    (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
+    (["--batch-size", "64", "--buffer-size", "32"], "--batch-size (64) must not exceed --buffer-size (32)"),
+    (["--eval-only"], "--eval-only needs --model-path"),
 ])
 def test_bad_input_is_one_clear_sentence(flags, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exit_info:
-        dqn_atari.main(tyro.cli(dqn_atari.Args, args=flags))
-    assert message in str(exit_info.value.code) and not os.path.exists(tmp_path / "runs")
+        dqn_atari.main(dqn_atari.parse_args(flags))
+    text = str(exit_info.value.code)
+    assert text.startswith("dqn_atari.py: error: ") and message in text and "\n" not in text
+    assert not os.path.exists(tmp_path / "runs")
 
 
 def test_a_classic_control_model_is_refused(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     torch.save({"script": "dqn.py", "network": "mlp", "args": {}, "q_network": {}}, tmp_path / "mlp.pt")
     with pytest.raises(SystemExit) as exit_info:
-        dqn_atari.main(tyro.cli(dqn_atari.Args, args=["--eval-only", "--model-path", "mlp.pt"]))
+        dqn_atari.main(dqn_atari.parse_args(["--eval-only", "--model-path", "mlp.pt"]))
     assert "saved by dqn.py" in str(exit_info.value.code)
 
 
@@ -190,3 +193,22 @@ def test_smoke_run_save_and_eval(num_envs, tmp_path):
     saved = torch.load(os.path.join(run_dir, "dqn_atari.pt"), weights_only=True)
     assert saved["network"] == "nature_cnn" and saved["args"]["num_envs"] == num_envs
     assert "step 400/400 100.0%" in proc.stdout
+
+
+def test_bf16_and_video(tmp_path):
+    """--bf16 trains (finite losses, not the fp32 ones), a resume may switch it, and --capture-video writes the
+    first environment's episodes."""
+    runs = {}
+    for name, extra in (("fp32", []), ("bf16", ["--bf16", "--capture-video"])):
+        os.makedirs(tmp_path / name)
+        run_script("dqn_atari.py", *TINY, *extra, cwd=tmp_path / name)
+        (run_dir,) = run_dirs(tmp_path / name)
+        runs[name] = run_dir, [v for _, v in scalars(run_dir)["losses/td_loss"]]
+    (run_dir, bf16), (_, fp32) = runs["bf16"], runs["fp32"]
+    assert len(bf16) == 2 and all(np.isfinite(bf16)) and bf16 != fp32
+    videos = [os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "bf16" / "videos") for f in fs]
+    assert videos and all(f.endswith(".mp4") and os.path.getsize(f) > 1000 for f in videos)
+    proc = run_script("dqn_atari.py", "--resume", run_dir, "--total-timesteps", "500", "--no-bf16",
+                      cwd=tmp_path / "bf16")
+    assert "resumed at step 400" in proc.stdout
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["args"]["bf16"] is False

@@ -2,6 +2,7 @@
 and whole runs as a user makes them (smoke, save/eval, determinism)."""
 import importlib
 import os
+import re
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import torch
 import tyro
 from helpers import CountingEnv, run_dirs, run_script, scalars
 
-SCRIPTS = [s for s in ("dqn.py", "dqn_polyak.py") if os.path.exists(os.path.join(os.path.dirname(__file__), "..", s))]
+SCRIPTS = ["dqn.py", "dqn_polyak.py"]  # listed, not globbed: a script that goes missing fails its tests
 
 
 @pytest.fixture(params=SCRIPTS)
@@ -23,7 +24,7 @@ def module(script):
 
 def parse(script, *flags):
     mod = module(script)
-    return mod, tyro.cli(mod.Args, args=list(flags))
+    return mod, mod.parse_args(list(flags))
 
 
 # ---------------------------------------------------------------- replay buffer at episode boundaries
@@ -40,7 +41,7 @@ def test_replay_holds_exactly_the_real_transitions(script, num_envs, buffer_size
     # the test env must exercise both ends of an episode, on every sub-env
     assert any(done == 1.0 for *_, done in expected) and any(nxt[2] == 5 and not done for _, _, nxt, done in expected)
     kept = expected[-buffer_size:]
-    order = (np.arange(buffer.count) + (buffer.pos if buffer.count == buffer.size else 0)) % buffer.size
+    order = (np.arange(buffer.count) + (buffer.pos if buffer.count == buffer.capacity else 0)) % buffer.capacity
     stored = [(tuple(buffer.obs[i].astype(int)), buffer.rewards[i], tuple(buffer.next_obs[i].astype(int)),
                buffer.dones[i]) for i in order]
     assert buffer.count == len(kept)
@@ -56,7 +57,7 @@ def test_replay_memory_size_is_what_the_memory_check_counts(script):
     mod = module(script)
     buffer = mod.ReplayBuffer(1000, (6,), torch.device("cpu"))
     arrays = (buffer.obs, buffer.next_obs, buffer.actions, buffer.rewards, buffer.dones)
-    assert sum(a.nbytes for a in arrays) == 1000 * mod.ReplayBuffer.bytes_per_entry(6)
+    assert sum(a.nbytes for a in arrays) == 1000 * mod.ReplayBuffer.bytes_per_entry((6,))
 
 
 def test_replay_sample_shapes_and_range(script):
@@ -64,7 +65,7 @@ def test_replay_sample_shapes_and_range(script):
     buffer = mod.ReplayBuffer(10, (2,), torch.device("cpu"))
     for i in range(14):  # wraps: holds i = 4..13
         buffer.add(np.full((1, 2), i, np.float32), np.array([i % 2]), np.array([i], np.float32),
-                   np.full((1, 2), i + 1, np.float32), np.array([0.0], np.float32))
+                   np.full((1, 2), i + 1, np.float32), np.array([0.0], np.float32), np.array([False]))
     obs, actions, rewards, next_obs, dones = buffer.sample(500, np.random.default_rng(0))
     assert obs.shape == (500, 2) and actions.dtype == torch.int64 and rewards.shape == (500,)
     assert set(rewards.tolist()) == set(range(4, 14))
@@ -177,15 +178,15 @@ def test_bad_model_files_are_refused(script, tmp_path, monkeypatch):
     for name, message in [("garbage.pt", "not a readable model file"), ("other.pt", f"not a model saved by {script}"),
                           ("atari.pt", "saved by dqn_atari.py")]:
         with pytest.raises(SystemExit) as exit_info:
-            mod.main(tyro.cli(mod.Args, args=["--eval-only", "--model-path", name]))
+            mod.main(mod.parse_args(["--eval-only", "--model-path", name]))
         assert message in str(exit_info.value.code)
 
 
 def test_bad_input_from_the_shell_exits_non_zero_without_traceback(script, tmp_path):
     proc = run_script(script, "--env-id", "Pendulum-v1", cwd=tmp_path, check=False)
     assert proc.returncode == 1
-    assert proc.stderr.strip() == (f"{script}: error: Pendulum-v1 has a Box action space; DQN needs discrete actions "
-                                   "(pick an environment with a Discrete action space).")
+    assert proc.stderr.strip() == (f"{script}: error: Pendulum-v1 has the action space Box(-2.0, 2.0, (1,), float32); "
+                                   "DQN needs discrete actions (Discrete, starting at 0).")
 
 
 # ---------------------------------------------------------------- whole runs
@@ -211,19 +212,41 @@ def test_smoke_run_logs_cleanrl_tags(script, num_envs, tmp_path):
     assert "step 600/600 100.0%" in proc.stdout
 
 
+def printed_returns(stdout):
+    return [float(r) for r in re.search(r"over \d+ episodes: \[(.*)\]", stdout)[1].split(", ")]
+
+
 def test_save_model_then_eval_only(script, tmp_path):
-    run_script(script, *short(script), "--save-model", "--eval-episodes", "3", "--exp-name", "saved", cwd=tmp_path)
+    proc = run_script(script, *short(script), "--save-model", "--eval-episodes", "3", "--exp-name", "saved",
+                      cwd=tmp_path)
     (run_dir,) = run_dirs(tmp_path)
     model_path = os.path.join(run_dir, "saved.pt")
     saved = torch.load(model_path, weights_only=True)
     assert saved["script"] == script and saved["args"]["env_id"] == "CartPole-v1"
     evals = scalars(run_dir)["eval/episodic_return"]
-    assert [s for s, _ in evals] == [0, 1, 2] and all(v >= 8 for _, v in evals)  # no CartPole episode is shorter
+    assert [s for s, _ in evals] == [0, 1, 2] and [v for _, v in evals] == printed_returns(proc.stdout)
+    # the saved model, evaluated on its own, plays the same episodes as the run's final evaluation did
     proc = run_script(script, "--eval-only", "--model-path", model_path, "--eval-episodes", "2", "--capture-video",
                       cwd=tmp_path)
-    assert "mean return" in proc.stdout
+    assert printed_returns(proc.stdout) == [v for _, v in evals][:2]
     videos = [os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "videos") for f in fs]
     assert videos and all(f.endswith(".mp4") and os.path.getsize(f) > 1000 for f in videos)
+
+
+def test_eval_only_plays_the_saved_weights(script, tmp_path, monkeypatch):
+    """FixedEpisodeEnv pays 1 for action 1: a model that prefers action 1 scores ~9 an episode, one that prefers 0 ~0."""
+    monkeypatch.chdir(tmp_path)
+    mod = module(script)
+    means = {}
+    for preferred in (0, 1):
+        q_network = mod.QNetwork(2, 2, (16,))
+        with torch.no_grad():
+            q_network.layers[-1].bias[preferred] = 100.0
+        torch.save(dict(script=script, network=mod.NETWORK, args=vars(mod.Args(env_id="FixedEpisodeEnv-v0",
+                        hidden_sizes=(16,))), q_network=q_network.state_dict()), f"{preferred}.pt")
+        out = mod.main(mod.parse_args(["--eval-only", "--model-path", f"{preferred}.pt", "--eval-episodes", "5"]))
+        means[preferred] = np.mean(out["eval_returns"])
+    assert means[1] > 8 and means[0] < 1, means
 
 
 def test_same_seed_same_run(script, tmp_path):

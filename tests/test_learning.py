@@ -13,7 +13,7 @@ FAST = ["--total-timesteps", "50000", "--learning-starts", "1000", "--train-freq
         "--batch-size", "64", "--exploration-fraction", "0.1", "--end-e", "0.01", "--buffer-size", "50000"]
 
 
-@pytest.mark.parametrize("script", [s for s in ("dqn.py", "dqn_polyak.py") if os.path.exists(os.path.join(ROOT, s))])
+@pytest.mark.parametrize("script", ["dqn.py", "dqn_polyak.py"])
 def test_cartpole_is_learned_on_three_seeds(script, tmp_path):
     # the target network at the pace of these short runs: copied every 200 steps, or averaged with τ = 0.02
     flags = FAST + (["--target-network-frequency", "200"] if script == "dqn.py" else ["--tau", "0.02"])

@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 import torch
-import tyro
 from helpers import ROOT, run_dirs, run_script, scalars
 
 CLASSIC = ["--total-timesteps", "3000", "--learning-starts", "500", "--batch-size", "32", "--train-frequency", "4",
@@ -18,7 +17,7 @@ CLASSIC = ["--total-timesteps", "3000", "--learning-starts", "500", "--batch-siz
 ATARI = ["--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "1000", "--train-frequency", "4",
          "--target-network-frequency", "100", "--checkpoint-buffer"]
 FLAGS = {"dqn.py": CLASSIC, "dqn_polyak.py": CLASSIC, "dqn_atari.py": ATARI}
-SCRIPTS = [s for s in FLAGS if os.path.exists(os.path.join(ROOT, s))]
+SCRIPTS = list(FLAGS)
 
 
 def flags(script, total=None, every=None):
@@ -43,22 +42,29 @@ def same_state(a, b):
     return a == b
 
 
+def start_and_wait_for_a_checkpoint(script, tmp_path, every, **popen):
+    """A run too long to end during a test, returned once its first checkpoint is on disk."""
+    cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags(script, total=10**7, every=every)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1"), **popen)
+    deadline = time.time() + 300
+    while not list(tmp_path.glob("runs/*/checkpoint.pt")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.glob("runs/*/checkpoint.pt")) and proc.poll() is None, "no checkpoint while the run went on"
+    return proc
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_killed_run_resumes_with_one_continuous_step_axis(script, tmp_path):
-    total = 50000 if script != "dqn_atari.py" else 1500  # long enough to be killed midway
-    cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags(script, total=total, every=total // 10)]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (checkpoints := list(tmp_path.glob("runs/*/checkpoint.pt"))) and time.time() < deadline:
-        time.sleep(0.05)
-    assert checkpoints and proc.poll() is None, "no checkpoint before the run ended"
+    every = 2000 if script != "dqn_atari.py" else 150
+    proc = start_and_wait_for_a_checkpoint(script, tmp_path, every, stdout=subprocess.DEVNULL)
     time.sleep(random.uniform(0, 1.5))  # anywhere after the first checkpoint, a write in progress included
     proc.kill()
     proc.wait()
     (run_dir,) = run_dirs(tmp_path)
     step = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True, mmap=True)["global_step"]
-    assert 0 < step < total
-    proc = run_script(script, "--resume", run_dir, cwd=tmp_path)
+    assert step > 0 and step % every == 0
+    total = step + 3 * every  # the run was to go on to 10M steps: resumed and ended sooner
+    proc = run_script(script, "--resume", run_dir, "--total-timesteps", str(total), cwd=tmp_path)
     assert f"resumed at step {step:,}" in proc.stdout
     assert run_dirs(tmp_path) == [run_dir]  # the same run directory, no new one
     logged = scalars(run_dir)
@@ -72,30 +78,39 @@ def test_killed_run_resumes_with_one_continuous_step_axis(script, tmp_path):
 def test_resume_restores_weights_optimizer_and_memory_bit_for_bit(script, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     mod = module(script)
-    mod.main(tyro.cli(mod.Args, args=[*flags(script), "--no-cuda"]))
+    mod.main(mod.parse_args([*flags(script), "--no-cuda"]))
     (run_dir,) = run_dirs(tmp_path)
     saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
     # resume the finished run without extending it: nothing is trained, everything is restored
-    out = mod.main(tyro.cli(mod.Args, args=["--resume", run_dir, "--no-cuda"]))
+    out = mod.main(mod.parse_args(["--resume", run_dir, "--no-cuda"]))
     assert same_state(out["q_network"].state_dict(), saved["q_network"])
     assert same_state(out["target_network"].state_dict(), saved["target_network"])
     assert same_state(out["optimizer"].state_dict(), saved["optimizer"])
     memory, saved_memory = out["replay_buffer"].state_dict(), saved["replay_buffer"]
     n = saved_memory["count"]  # dqn_atari.py's memory then takes the new episodes' first frames: one entry more
-    assert 0 < n < out["replay_buffer"].capacity if script == "dqn_atari.py" else 0 < n < out["replay_buffer"].size
+    assert 0 < n < out["replay_buffer"].capacity
     assert memory["count"] == n + (script == "dqn_atari.py")
     assert all(torch.equal(memory[k][:n], saved_memory[k][:n]) for k in saved_memory if k not in ("pos", "count"))
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_main_gives_the_signal_handlers_back(script, tmp_path, monkeypatch):
-    """In-process callers (notebooks, tests) get their own Ctrl-C and SIGTERM handling back after a run."""
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the failed run's log writer
+@pytest.mark.parametrize("fails", [False, True])
+def test_main_gives_the_signal_handlers_back(script, fails, tmp_path, monkeypatch):
+    """In-process callers (notebooks, tests) get their own Ctrl-C and SIGTERM handling back after a run, also
+    after one that raised in the loop."""
     monkeypatch.chdir(tmp_path)
     mod = module(script)
+    if fails:
+        monkeypatch.setattr(mod, "td_update", lambda *a: 1 / 0)
     mine = lambda signum, frame: None  # noqa: E731
     before = {sig: signal.signal(sig, mine) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        mod.main(tyro.cli(mod.Args, args=[*flags(script, total=600), "--no-cuda"]))
+        if fails:
+            with pytest.raises(ZeroDivisionError):
+                mod.main(mod.parse_args([*flags(script, total=600), "--no-cuda"]))
+        else:
+            mod.main(mod.parse_args([*flags(script, total=600), "--no-cuda"]))
         assert signal.getsignal(signal.SIGINT) is mine and signal.getsignal(signal.SIGTERM) is mine
     finally:
         for sig, handler in before.items():
@@ -123,7 +138,7 @@ def test_resumed_run_makes_the_same_updates_as_an_uninterrupted_one(script, tmp_
         for extra in runs:
             if "RUN" in extra:
                 extra[extra.index("RUN")] = run_dirs(tmp_path / name)[0]
-            out = mod.main(tyro.cli(mod.Args, args=common + extra))
+            out = mod.main(mod.parse_args(common + extra))
         (run_dir,) = run_dirs(tmp_path / name)
         results[name] = (out, scalars(run_dir))
     (a, logs_a), (b, logs_b) = results["straight"], results["resumed"]
@@ -137,11 +152,9 @@ def test_resumed_run_makes_the_same_updates_as_an_uninterrupted_one(script, tmp_
 @pytest.mark.parametrize("script", SCRIPTS)
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_checkpoints_and_prints_the_resume_command(script, signum, tmp_path):
-    cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags(script, total=200000, every=1000000)]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().startswith(f"{script}: run ")  # started: the handlers are in place
-    time.sleep(3)
+    every = 500 if script != "dqn_atari.py" else 100
+    proc = start_and_wait_for_a_checkpoint(script, tmp_path, every, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           text=True)  # in the loop: the handlers are in place
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signum, err
@@ -149,7 +162,7 @@ def test_interrupt_checkpoints_and_prints_the_resume_command(script, signum, tmp
     path = os.path.join("runs", os.path.basename(run_dir), "checkpoint.pt")
     assert f"resume with: python {script} --resume {path}" in out
     step = torch.load(tmp_path / path, weights_only=True)["global_step"]
-    assert 0 < step < 200000 and f"checkpoint written at step {step:,}" in out
+    assert step > every and f"checkpoint written at step {step:,}" in out
     assert "Traceback" not in err
 
 
@@ -157,24 +170,27 @@ def test_interrupt_checkpoints_and_prints_the_resume_command(script, signum, tmp
 def test_bad_checkpoints_are_refused_with_a_sentence(script, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     mod = module(script)
-    mod.main(tyro.cli(mod.Args, args=[*flags(script), "--no-cuda"]))
+    mod.main(mod.parse_args([*flags(script), "--no-cuda"]))
     (run_dir,) = run_dirs(tmp_path)
     good = open(os.path.join(run_dir, "checkpoint.pt"), "rb").read()
     (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
     (tmp_path / "corrupted.pt").write_bytes(b"\x00" * 4096 + good[4096:])
     other = "dqn_polyak.py" if script == "dqn.py" else "dqn.py"
-    torch.save({"script": other, "global_step": 5}, tmp_path / "other.pt")
+    torch.save({**torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True), "script": other},
+               tmp_path / "other.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     cases = [("truncated.pt", "is not a readable checkpoint"), ("corrupted.pt", "is not a readable checkpoint"),
-             ("other.pt", f"is a checkpoint of {other}: resume it with that script"),
-             ("missing.pt", "does not exist")]
+             ("other.pt", f"is a checkpoint saved by {other}: resume it with that script"),
+             ("foreign.pt", f"is not a checkpoint saved by {script}"), ("missing.pt", "does not exist")]
     for name, message in cases:
         with pytest.raises(SystemExit) as exit_info:
-            mod.main(tyro.cli(mod.Args, args=["--resume", name]))
-        assert message in str(exit_info.value.code), name
+            mod.main(mod.parse_args(["--resume", name]))
+        text = str(exit_info.value.code)
+        assert text.startswith(f"{script}: error: ") and message in text and "\n" not in text, name
     for bad, message in [(["--learning-rate", "0.5"], "--learning-rate 0.5 differs from the checkpoint's"),
                          (["--total-timesteps", "10"], "--total-timesteps 10 is below the checkpoint's step")]:
         with pytest.raises(SystemExit) as exit_info:
-            mod.main(tyro.cli(mod.Args, args=["--resume", run_dir, *bad]))
+            mod.main(mod.parse_args(["--resume", run_dir, *bad]))
         assert message in str(exit_info.value.code)
 
 
@@ -202,3 +218,35 @@ def test_a_resume_without_the_memory_refills_it_before_learning(script, tmp_path
     # learning pauses for learning_starts steps after the resume, then goes on
     assert steps == list(range(learning_starts + 100, total + 1, 100)) + \
         list(range(total + learning_starts + 100, total + learning_starts + 301, 100))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_resume_takes_the_flags_as_typed(script, tmp_path, monkeypatch):
+    """A flag typed at its default value is typed all the same: --total-timesteps equal to the default extends the
+    run to it, and an algorithm flag at its default, unlike the checkpoint's, is refused."""
+    monkeypatch.chdir(tmp_path)
+    mod = module(script)
+    default = mod.Args()
+    changed = str(default.learning_rate * 2)
+    mod.main(mod.parse_args([*flags(script, total=600), "--learning-rate", changed, "--no-cuda"]))
+    (run_dir,) = run_dirs(tmp_path)
+    args = mod.parse_args(["--resume", run_dir, "--total-timesteps", str(default.total_timesteps)])
+    assert args.total_timesteps == default.total_timesteps and args.learning_rate == float(changed)
+    assert mod.parse_args(["--resume", run_dir]).total_timesteps == 600  # not typed: the checkpoint's
+    with pytest.raises(SystemExit) as exit_info:
+        mod.main(mod.parse_args(["--resume", run_dir, "--learning-rate", str(default.learning_rate)]))
+    assert f"--learning-rate {default.learning_rate} differs from the checkpoint's {float(changed)}" in str(
+        exit_info.value.code)
+
+
+@pytest.mark.parametrize("script", ["dqn.py", "dqn_atari.py"])
+def test_the_target_is_updated_once_per_period_crossed(script, tmp_path, monkeypatch):
+    """4 envs and a period of 2 steps cross two periods a loop iteration: two updates, each with τ."""
+    monkeypatch.chdir(tmp_path)
+    mod = module(script)
+    taus = []
+    monkeypatch.setattr(mod, "update_target", lambda target, online, tau: taus.append(tau))
+    mod.main(mod.parse_args([*flags(script, total=400), "--num-envs", "4", "--target-network-frequency", "2",
+                             "--tau", "0.5", "--checkpoint-frequency", "0", "--no-cuda"]))
+    learning_starts = int(FLAGS[script][3])
+    assert taus == [0.5] * ((400 - learning_starts) // 2)
