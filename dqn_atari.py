@@ -445,8 +445,8 @@ def parse_args(argv=None) -> Args:
     """The command line; on --resume the checkpoint's flags are the defaults, so what is typed is what differs."""
     args = tyro.cli(Args, args=argv)
     if args.resume and not args.eval_only:
-        saved = load(args.resume, "--resume")["args"]
-        args = tyro.cli(Args, args=argv, default=Args(**{**saved, **{k: getattr(args, k) for k in RUN_FLAGS}}))
+        checkpoint_args = load(args.resume, "--resume")["args"]
+        args = tyro.cli(Args, args=argv, default=Args(**{**checkpoint_args, **{k: getattr(args, k) for k in RUN_FLAGS}}))
     return args
 
 

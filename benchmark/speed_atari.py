@@ -22,6 +22,18 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+
+def machine() -> str:
+    """The CPU model, its cores, and the instructions bf16 speed depends on (Linux's /proc/cpuinfo)."""
+    try:
+        info = open("/proc/cpuinfo").read()
+    except OSError:
+        return f"{os.cpu_count()} CPUs"
+    model = info.split("model name")[1].split(":", 1)[1].splitlines()[0].strip()
+    flags = set(info.split("flags")[1].split(":", 1)[1].splitlines()[0].split())
+    extra = [name for flag, name in (("avx512_bf16", "AVX-512 BF16"), ("amx_bf16", "AMX")) if flag in flags]
+    return f"{model}, {os.cpu_count()} CPUs, {', '.join(extra) or 'no AVX-512 BF16, no AMX'}"
+
 FILL = """
 import resource, sys, time
 import numpy as np, torch
@@ -77,7 +89,7 @@ def main():
     opts.configs = opts.config or ["", "--bf16", "--torch-threads 1", "--bf16 --torch-threads 1"]
     import torch
 
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs: {open('/proc/cpuinfo').read().split('model name')[1].split(':')[1].splitlines()[0].strip()}")
+    print(f"torch {torch.__version__}, {machine()}", flush=True)
     if not opts.memory_only:
         for i, config in enumerate(opts.configs):
             before, after, rss = run_config(shlex.split(config), opts, os.path.join(ROOT, "benchmark", "results", "work",

@@ -21,6 +21,18 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def machine() -> str:
+    """The CPU model, its cores, and the instructions bf16 speed depends on (Linux's /proc/cpuinfo)."""
+    try:
+        info = open("/proc/cpuinfo").read()
+    except OSError:
+        return f"{os.cpu_count()} CPUs"
+    model = info.split("model name")[1].split(":", 1)[1].splitlines()[0].strip()
+    flags = set(info.split("flags")[1].split(":", 1)[1].splitlines()[0].split())
+    extra = [name for flag, name in (("avx512_bf16", "AVX-512 BF16"), ("amx_bf16", "AMX")) if flag in flags]
+    return f"{model}, {os.cpu_count()} CPUs, {', '.join(extra) or 'no AVX-512 BF16, no AMX'}"
+
+
 def last_returns(run_dir: str, n: int = 20) -> list[float]:
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
@@ -34,6 +46,7 @@ def main():
     parser.add_argument("extra", nargs="*", help="flags passed on to the script (after --)")
     opts = parser.parse_args()
     env = dict(os.environ, OMP_NUM_THREADS="1")
+    print(machine(), flush=True)
     results = []
     work = os.path.join(ROOT, "benchmark", "results", "work", "speed_classic")
     os.makedirs(work, exist_ok=True)

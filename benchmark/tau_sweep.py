@@ -5,47 +5,59 @@
 
 Each run is an ordinary `python dqn_polyak.py --tau T --env-id E --seed S` (plus dqn.py itself as the
 baseline), `--workers` at a time with one torch thread each. A run's result (the mean return of its
-last 20 training episodes, read from its TensorBoard events) is kept in benchmark/results/tau_sweep/,
-so an interrupted sweep resumes where it stopped. Prints a markdown table: mean ± std over seeds.
+last 20 training episodes, read from its TensorBoard events, and its wall time) is a row of
+benchmark/results/tau_sweep.csv, so an interrupted sweep resumes where it stopped and a rerun skips the
+runs already there. Prints a markdown table: mean ± std over seeds.
 """
 import argparse
+import csv
 import glob
-import json
 import os
 import subprocess
 import sys
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIELDS = ["script", "env_id", "seed", "tau", "total_timesteps", "flags", "last20_return", "wall_s"]
+lock = threading.Lock()
 
 
-def run(job, opts):
+def key(row):
+    return row["script"], row["env_id"], str(row["seed"]), str(row["tau"]), str(row["total_timesteps"])
+
+
+def run(job, opts, done):
     script, tau, env_id, seed = job
-    name = f"{env_id}__{script[:-3]}__tau{tau}__{seed}__{opts.total_timesteps}"
-    result_path = os.path.join(opts.results, name + ".json")
-    if os.path.exists(result_path):
-        with open(result_path) as f:
-            return json.load(f)
+    row = dict(script=script, env_id=env_id, seed=seed, tau="" if tau is None else tau, total_timesteps=opts.total_timesteps)
+    if key(row) in done:
+        return done[key(row)]
+    name = f"{env_id}__{script[:-3]}__tau{row['tau'] or '-'}__{seed}__{opts.total_timesteps}"
     work = os.path.join(ROOT, "benchmark", "results", "work", "tau_sweep", name)
     os.makedirs(work, exist_ok=True)
     flags = ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(opts.total_timesteps), "--no-cuda"]
-    if tau is not None:
-        flags += ["--tau", str(tau)]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    subprocess.run([sys.executable, os.path.join(ROOT, script), *flags], cwd=work, env=env, check=True,
-                   stdout=subprocess.DEVNULL)
+    flags += ["--tau", str(tau)] if tau is not None else []
+    start = time.time()
+    subprocess.run([sys.executable, os.path.join(ROOT, script), *flags], cwd=work, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                   check=True, stdout=subprocess.DEVNULL)
     (run_dir,) = glob.glob(os.path.join(work, "runs", "*"))
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
     returns = [e.value for e in acc.Scalars("charts/episodic_return")]
-    result = dict(script=script, tau=tau, env_id=env_id, seed=seed, last20=float(np.mean(returns[-20:])))
-    with open(result_path, "w") as f:
-        json.dump(result, f)
-    print(f"{name}: last-20 mean return {result['last20']:.2f}", flush=True)
-    return result
+    row.update(flags=" ".join(flags), last20_return=float(np.mean(returns[-20:])), wall_s=round(time.time() - start, 1))
+    with lock:
+        new = not os.path.exists(opts.results)
+        with open(opts.results, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+    print(f"{name}: last-20 mean return {row['last20_return']:.2f} ({row['wall_s']} s)", flush=True)
+    return row
 
 
 def main():
@@ -55,24 +67,26 @@ def main():
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--total-timesteps", type=int, default=500000)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--results", default=os.path.join(ROOT, "benchmark", "results", "tau_sweep"))
+    parser.add_argument("--results", default=os.path.join(ROOT, "benchmark", "results", "tau_sweep.csv"))
     opts = parser.parse_args()
-    os.makedirs(opts.results, exist_ok=True)
+    done = {}
+    if os.path.exists(opts.results):
+        with open(opts.results, newline="") as f:
+            done = {key(row): row for row in csv.DictReader(f)}
     jobs = [("dqn_polyak.py", tau, env_id, seed) for tau in opts.taus for env_id in opts.envs for seed in opts.seeds]
     jobs += [("dqn.py", None, env_id, seed) for env_id in opts.envs for seed in opts.seeds]
     with ThreadPoolExecutor(opts.workers) as pool:
-        results = list(pool.map(lambda job: run(job, opts), jobs))
+        results = list(pool.map(lambda job: run(job, opts, done), jobs))
     print(f"\n| τ ({opts.total_timesteps:,} steps, seeds {' '.join(map(str, opts.seeds))}) | "
           + " | ".join(opts.envs) + " |")
     print("|---" * (len(opts.envs) + 1) + "|")
-    rows = [("dqn_polyak.py", tau) for tau in opts.taus] + [("dqn.py", None)]
-    for script, tau in rows:
+    for script, tau in [("dqn_polyak.py", str(tau)) for tau in opts.taus] + [("dqn.py", "")]:
         cells = []
         for env_id in opts.envs:
-            values = [r["last20"] for r in results if r["script"] == script and r["tau"] == tau and r["env_id"] == env_id]
+            values = [float(r["last20_return"]) for r in results
+                      if r["script"] == script and str(r["tau"]) == tau and r["env_id"] == env_id]
             cells.append(f"{np.mean(values):.2f} ± {np.std(values):.2f}")
-        label = f"{tau}" if tau is not None else "dqn.py (hard copy every 500 steps)"
-        print(f"| {label} | " + " | ".join(cells) + " |")
+        print(f"| {tau or 'dqn.py (hard copy every 500 steps)'} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
