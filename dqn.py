@@ -424,7 +424,7 @@ def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_retu
     """Puts a checkpoint's weights, optimizer, memory (if it has one) and random states back; returns the step, the
     ε schedule's length (a resume that extends the run keeps it) and the step learning starts at."""
     for name, part in parts.items():
-        if name in checkpoint:
+        if checkpoint.get(name) is not None:  # None: a memory not saved (--no-checkpoint-buffer)
             part.load_state_dict(checkpoint[name])
     rng.bit_generator.state = checkpoint["rng"]
     random.setstate(checkpoint["python_rng"])
@@ -433,7 +433,7 @@ def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_retu
         torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
     recent_returns.extend(checkpoint["recent_returns"])
     step = checkpoint["global_step"]  # without its memory a resumed run fills it again before learning
-    return step, checkpoint["exploration_steps"], args.learning_starts + step * ("replay_buffer" not in checkpoint)
+    return step, checkpoint["exploration_steps"], args.learning_starts + step * (checkpoint.get("replay_buffer") is None)
 
 
 class Interrupt:

@@ -371,8 +371,8 @@ CHECKS = [  # (flags, holds when the value is valid, what the value must be)
 
 
 def check_and_load(args: Args):
-    """One sentence for every bad input, before anything is made; returns the env's spaces and the checkpoint
-    (--resume) or model (--eval-only) to start from."""
+    """One sentence for every bad input, before anything is made; returns the game's action space and the
+    checkpoint (--resume) or model (--eval-only) to start from."""
     for names, valid, phrase in CHECKS:
         for name in names.split():
             require(valid(getattr(args, name)), f"--{name.replace('_', '-')} must be {phrase}, got {getattr(args, name)}.")
@@ -478,7 +478,7 @@ def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_retu
     """Puts a checkpoint's weights, optimizer, memory (if it has one) and random states back; returns the step, the
     ε schedule's length (a resume that extends the run keeps it) and the step learning starts at."""
     for name, part in parts.items():
-        if name in checkpoint:
+        if checkpoint.get(name) is not None:  # None: a memory not saved (--no-checkpoint-buffer)
             part.load_state_dict(checkpoint[name])
     rng.bit_generator.state = checkpoint["rng"]
     random.setstate(checkpoint["python_rng"])
@@ -487,7 +487,7 @@ def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_retu
         torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
     recent_returns.extend(checkpoint["recent_returns"])
     step = checkpoint["global_step"]  # without its memory a resumed run fills it again before learning
-    return step, checkpoint["exploration_steps"], args.learning_starts + step * ("replay_buffer" not in checkpoint)
+    return step, checkpoint["exploration_steps"], args.learning_starts + step * (checkpoint.get("replay_buffer") is None)
 
 
 class Interrupt:

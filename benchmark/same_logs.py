@@ -8,6 +8,7 @@ depend only on the algorithm (returns, lengths, losses, Q-values, ε), how many 
 and whether they are identical, else the first step where they differ. Wall-clock tags (SPS) are
 left out. Exits 1 if any compared tag differs.
 """
+import os
 import sys
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -25,6 +26,9 @@ def scalars(run_dir: str) -> dict:
 def main():
     if len(sys.argv) != 3:
         sys.exit(__doc__)
+    for run_dir in sys.argv[1:]:
+        if not os.path.isdir(run_dir):
+            sys.exit(f"same_logs.py: {run_dir} is not a run directory (runs/ENV__EXP__SEED__TIME)")
     a, b = scalars(sys.argv[1]), scalars(sys.argv[2])
     differ = False
     for tag in TAGS:
