@@ -3,13 +3,19 @@
 # the online one every `target_network_frequency` steps. The replay memory stores each frame once (≈7 KB a
 # transition, 7 GB for 1M) and rebuilds the 4-frame stacks when it samples.
 # Run `python dqn_atari.py --help` for the flags; README.md explains the algorithm and the logs.
+import errno
 import os
 import random
+import shutil
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
+
+if __name__ == "__main__":  # Ctrl-C in the seconds the imports below take: end quietly, not with a traceback
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 import ale_py
 import cv2
@@ -43,6 +49,7 @@ class Args:
     model_path: str = ""  # a model saved by `--save-model` (or a checkpoint), for `--eval-only`
     checkpoint_frequency: int = 250000  # steps between checkpoints to `runs/{run}/checkpoint.pt`, and at the end (0: none)
     checkpoint_buffer: bool = False  # if toggled, checkpoints hold the replay memory too (7 GB at 1M transitions)
+    skip_failed_checkpoints: bool = False  # if toggled, a checkpoint that cannot be written (a full disk) is skipped
     resume: str = ""  # a checkpoint, or its run directory, to continue (same run directory, schedule and logs)
 
     # Algorithm specific arguments
@@ -277,7 +284,7 @@ def evaluate(q_network, args: Args, run_name: str) -> list[float]:
 # ---------------------------------------------------------------- main: set up, then the training loop
 def main(args: Args):
     act_space, checkpoint, model = check_and_load(args)  # every input, before anything is made
-    run_name = checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = checkpoint["run_name"] if checkpoint else new_run(args, create=model is None)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -337,8 +344,8 @@ def main(args: Args):
                 save()
             if interrupt.signum:
                 break
-        if args.checkpoint_frequency or interrupt.signum:
-            save()
+        if interrupt.signum or args.checkpoint_frequency and not crossings(global_step, args.num_envs, args.checkpoint_frequency):
+            save()  # the last step's checkpoint, unless the loop has just written it
     log_step(writer, args, global_step, start, recent_returns)
     envs.close()
     if interrupt.signum:
@@ -365,6 +372,7 @@ CHECKS = [  # (flags, holds when the value is valid, what the value must be)
     ("torch_threads", lambda v: v >= 0, "0 (torch's default) or more"),
     ("learning_rate", lambda v: 0 < v < float("inf"), "a positive number"),  # written so that nan fails too
     ("seed", lambda v: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
+    ("exp_name", lambda v: v not in ("", ".", "..") and not {"/", "\0"} & set(v), "a file name (no '/')"),
     ("exploration_fraction tau", lambda v: 0 < v <= 1, "in (0, 1]"),
     ("gamma start_e end_e", lambda v: 0 <= v <= 1, "in [0, 1]"),
 ]
@@ -381,13 +389,12 @@ def check_and_load(args: Args):
     require(args.learning_starts >= args.batch_size, f"--learning-starts ({args.learning_starts}) must be at least "
             f"--batch-size ({args.batch_size}), so that the first minibatch can be sampled.")
     require(args.model_path or not args.eval_only, "--eval-only needs --model-path PATH, a model saved by --save-model.")
-    checkpoint = check_resume(args, load(args.resume, "--resume")) if args.resume and not args.eval_only else None
-    model = load(args.model_path, "--model-path") if args.eval_only else None
-    if model is not None:  # evaluate on the environment the model was trained on
-        args.env_id = model["args"]["env_id"]
+    checkpoint = check_saved(args, load(args.resume, "--resume"), "--resume") if args.resume and not args.eval_only else None
+    model = check_saved(args, load(args.model_path, "--model-path"), "--model-path") if args.eval_only else None
     act_space = check_env(args.env_id)
     if model is None:
         check_memory(args.buffer_size, ReplayBuffer.bytes_per_entry())
+        warn_if_nothing_is_learned(args)
     return act_space, checkpoint, model
 
 
@@ -417,6 +424,14 @@ def check_memory(buffer_size: int, bytes_per_entry: int):
             f"(e.g. --buffer-size {max(int((available - 1.5e9) / bytes_per_entry), 0)}).")
 
 
+def warn_if_nothing_is_learned(args: Args):
+    last_step = -(-args.total_timesteps // args.num_envs) * args.num_envs  # the loop's last step
+    if args.learning_starts >= last_step:  # allowed: filling the memory, a random baseline, timing start-up
+        print(f"{SCRIPT}: warning: --learning-starts {args.learning_starts} is not below the run's last step "
+              f"{last_step} (--total-timesteps, --num-envs): this run acts and fills the memory, and learns nothing.",
+              file=sys.stderr, flush=True)
+
+
 def load(path: str, flag: str) -> dict:
     """A model (--model-path) or a checkpoint (--resume, which takes its run directory too) of this script.
     A checkpoint holds a model, so --eval-only takes one as well."""
@@ -438,40 +453,77 @@ def load(path: str, flag: str) -> dict:
 # On a resume these flags come from the command line, --total-timesteps defaults to the checkpoint's (and may be
 # raised), and every other flag is the algorithm or a shape, fixed by the checkpoint.
 RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_episodes", "eval_only", "model_path",
-             "checkpoint_frequency", "checkpoint_buffer", "resume", "torch_deterministic"}
+             "checkpoint_frequency", "checkpoint_buffer", "skip_failed_checkpoints", "resume", "torch_deterministic"}
 
 
 def parse_args(argv=None) -> Args:
-    """The command line; on --resume the checkpoint's flags are the defaults, so what is typed is what differs."""
+    """The command line. On --resume (--eval-only) the checkpoint's (model's) flags are the defaults, so what is
+    typed is what differs from them; RUN_FLAGS keep their own defaults."""
     args = tyro.cli(Args, args=argv)
-    if args.resume and not args.eval_only:
-        checkpoint_args = load(args.resume, "--resume")["args"]
-        args = tyro.cli(Args, args=argv, default=Args(**{**checkpoint_args, **{k: getattr(args, k) for k in RUN_FLAGS}}))
+    path, flag = (args.model_path, "--model-path") if args.eval_only else (args.resume, "--resume")
+    if path:
+        saved_args = load(path, flag)["args"]
+        args = tyro.cli(Args, args=argv, default=Args(**{**saved_args, **{k: getattr(args, k) for k in RUN_FLAGS}}))
     return args
 
 
-def check_resume(args: Args, checkpoint: dict) -> dict:
-    for name, value in checkpoint["args"].items():
-        require(name in RUN_FLAGS | {"total_timesteps"} or getattr(args, name) == value,
-                f"--{name.replace('_', '-')} {getattr(args, name)} differs from the checkpoint's {value}: "
-                "a resumed run keeps its algorithm and shapes (leave the flag out).")
-    require(args.total_timesteps >= checkpoint["global_step"], f"--total-timesteps {args.total_timesteps} is below "
-            f"the checkpoint's step {checkpoint['global_step']}: it may only be raised, to extend the run.")
-    return checkpoint
+def check_saved(args: Args, saved: dict, flag: str) -> dict:
+    """A resumed run keeps the checkpoint's algorithm and shapes; a model is evaluated on its environment and network."""
+    resume, what = flag == "--resume", "checkpoint" if flag == "--resume" else "model"
+    fixed = saved["args"].keys() - RUN_FLAGS - {"total_timesteps"} if resume else {"env_id", "hidden_sizes"}
+    why = "a resumed run keeps its algorithm and shapes" if resume else "a model is evaluated where it was trained"
+    for name in fixed & saved["args"].keys():
+        require(getattr(args, name) == saved["args"][name], f"--{name.replace('_', '-')} {getattr(args, name)} differs "
+                f"from the {what}'s {saved['args'][name]}: {why} (leave the flag out).")
+    require(not resume or args.total_timesteps >= saved["global_step"], f"--total-timesteps {args.total_timesteps} is "
+            f"below the checkpoint's step {saved.get('global_step')}: it may only be raised, to extend the run.")
+    return saved
 
 
 def save_checkpoint(path: str, parts: dict, args: Args, rng: np.random.Generator, **counters):
-    """To a temporary file, synced, then renamed over the old one: a crash at any instant leaves the previous
-    checkpoint or the new one, never half of one."""
     state = {name: part.state_dict() for name, part in parts.items() if name != "replay_buffer" or args.checkpoint_buffer}
     state.update(counters, script=SCRIPT, network=NETWORK, args=asdict(args), rng=rng.bit_generator.state,
                  python_rng=random.getstate(), torch_rng=torch.get_rng_state(),
                  cuda_rng=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [])
-    with open(f"{path}.tmp", "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(f"{path}.tmp", path)
+    write(path, state, f"the checkpoint of step {counters['global_step']:,}", args.skip_failed_checkpoints)
+
+
+def write(path: str, state: dict, what: str, keep_going: bool = False):
+    """To a temporary file, synced, then renamed over the old one: a crash at any instant leaves the previous
+    file or the new one, never half of one."""
+    try:
+        with open(f"{path}.tmp", "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(f"{path}.tmp", path)
+    except (OSError, RuntimeError) as e:  # torch.save follows a full disk's OSError with a RuntimeError
+        write_failed(e, what, f"{path}.tmp", keep_going)
+
+
+def write_failed(error: Exception, what: str, partial: str = "", keep_going: bool = False):
+    """A write that failed (a full disk, a quota): the partial file goes, one sentence says what failed, how much
+    room there is and what is intact, then the run stops, or goes on if asked to."""
+    cause = error if isinstance(error, OSError) else error.__context__
+    if not isinstance(cause, OSError):
+        raise error
+    written = os.path.getsize(partial) if os.path.isfile(partial) else 0
+    if os.path.isfile(partial):
+        os.remove(partial)
+    run_dir = os.path.dirname(partial)
+    kept = os.path.join(run_dir, "checkpoint.pt")
+    intact = (f"the checkpoint of step {torch.load(kept, weights_only=True, mmap=True)['global_step']:,} is intact; "
+              f"make room, then resume with --resume {run_dir}{' --save-model' if what == 'the model' else ''}"
+              if os.path.exists(kept) else "no checkpoint of this run exists" if partial else
+              "the run's last checkpoint is intact; make room, then resume with --resume runs/RUN")
+    need = os.path.getsize(kept) if os.path.exists(kept) and what != "the model" else written
+    room = (f"{'about' if need > written else 'more than'} {need / 1e6:.2f} MB needed, " if need else "") + \
+        f"{shutil.disk_usage(run_dir or '.').free / 1e6:.2f} MB free"
+    message = f"could not write {what}{f' to {partial}' if partial else ''} ({cause.strerror}; {room}): {intact}"
+    if keep_going:
+        print(f"{SCRIPT}: warning: {message}; the run goes on (--skip-failed-checkpoints).", file=sys.stderr, flush=True)
+    else:
+        require(False, message + ".")
 
 
 def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_returns: deque, args: Args):
@@ -480,6 +532,8 @@ def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_retu
     for name, part in parts.items():
         if checkpoint.get(name) is not None:  # None: a memory not saved (--no-checkpoint-buffer)
             part.load_state_dict(checkpoint[name])
+    if os.path.exists(tmp := f"runs/{checkpoint['run_name']}/checkpoint.pt.tmp"):
+        os.remove(tmp)  # a write the run was killed in
     rng.bit_generator.state = checkpoint["rng"]
     random.setstate(checkpoint["python_rng"])
     torch.set_rng_state(checkpoint["torch_rng"])
@@ -508,6 +562,20 @@ class Interrupt:
             os._exit(128 + signum)
         self.signum = signum
         print(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)", flush=True)
+
+
+def new_run(args: Args, create: bool) -> str:
+    """runs/{env}__{exp}__{seed}__{unix time}, created here and only here: a run started in the same second (a
+    sweep) gets a suffix instead of sharing a directory; --eval-only makes none."""
+    name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    for run_name in [name, *(f"{name}-{k}" for k in range(2, 1000))]:
+        try:
+            if create:
+                os.makedirs(f"runs/{run_name}")
+            return run_name
+        except FileExistsError:
+            pass
+    require(False, f"runs/{name} and 998 suffixed directories exist already: clean up runs/.")
 
 
 def open_log(args: Args, run_name: str, start_step: int, device) -> SummaryWriter:
@@ -554,7 +622,7 @@ def log_step(writer, args: Args, global_step: int, start: tuple, recent_returns,
 
 def save_model(q_network, args: Args, run_name: str, writer):
     model_path = f"runs/{run_name}/{args.exp_name}.pt"
-    torch.save(dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), model_path)
+    write(model_path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
     print(f"model saved to {model_path}")
     for idx, episodic_return in enumerate(evaluate(q_network, args, run_name)):
         writer.add_scalar("eval/episodic_return", episodic_return, idx)
@@ -596,4 +664,11 @@ class VideoRecorder(gym.Wrapper):
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    # TensorBoard's writer thread meets a full disk first; the next write in the loop raises its error again, below
+    threading.excepthook = lambda hook: None if issubclass(hook.exc_type, OSError) else threading.__excepthook__(hook)
+    try:
+        main(parse_args())
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        write_failed(e, "the TensorBoard log")

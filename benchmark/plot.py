@@ -29,7 +29,7 @@ CLEANRL = {("CartPole-v1", "dqn"): "488.69 ± 16.11", ("Acrobot-v1", "dqn"): "-9
            ("MountainCar-v0", "dqn"): "-194.95 ± 8.48",
            ("BreakoutNoFrameskip-v4", "dqn_atari"): "366.9 ± 39.9 (10M steps)",
            ("PongNoFrameskip-v4", "dqn_atari"): "20.25 ± 0.41 (10M steps)"}
-RUN = re.compile(r"^(?P<env>.+)__(?P<exp>[^_].*?)__(?P<seed>\d+)__(?P<time>\d+)$")
+RUN = re.compile(r"^(?P<env>.+)__(?P<exp>[^_].*?)__(?P<seed>\d+)__(?P<time>\d+)(-\d+)?$")  # -2: same second
 
 
 def find_runs(paths):

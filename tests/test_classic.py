@@ -161,9 +161,9 @@ BAD_INPUTS = [
 @pytest.mark.parametrize("flags,message", BAD_INPUTS, ids=[" ".join(f) for f, _ in BAD_INPUTS])
 def test_bad_input_is_one_clear_sentence(script, flags, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    mod, args = parse(script, *flags)
+    mod = module(script)
     with pytest.raises(SystemExit) as exit_info:
-        mod.main(args)
+        mod.main(mod.parse_args(list(flags)))  # parsing reads the model of --eval-only: it may refuse too
     text = str(exit_info.value.code)
     assert text.startswith(f"{script}: error: ") and message in text and "\n" not in text
     assert not os.path.exists(tmp_path / "runs")  # refused before anything was made
