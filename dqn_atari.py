@@ -457,13 +457,14 @@ RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "ev
 
 
 def parse_args(argv=None) -> Args:
-    """The command line. On --resume (--eval-only) the checkpoint's (model's) flags are the defaults, so what is
-    typed is what differs from them; RUN_FLAGS keep their own defaults."""
+    """The command line. On --resume the checkpoint's flags are the defaults but for RUN_FLAGS, on --eval-only the
+    model's environment and network are: so what is typed is what differs from them."""
     args = tyro.cli(Args, args=argv)
     path, flag = (args.model_path, "--model-path") if args.eval_only else (args.resume, "--resume")
     if path:
         saved_args = load(path, flag)["args"]
-        args = tyro.cli(Args, args=argv, default=Args(**{**saved_args, **{k: getattr(args, k) for k in RUN_FLAGS}}))
+        own = asdict(args).keys() - {"env_id", "hidden_sizes"} if args.eval_only else RUN_FLAGS
+        args = tyro.cli(Args, args=argv, default=Args(**{**saved_args, **{k: getattr(args, k) for k in own}}))
     return args
 
 
