@@ -462,7 +462,8 @@ def write_failed(error: Exception, what: str, partial: str = "", keep_going: boo
               f"make room, then resume with --resume {run_dir}{' --save-model' if what == 'the model' else ''}"
               if os.path.exists(kept) else "no checkpoint of this run exists" if partial else
               "the run's last checkpoint is intact; make room, then resume with --resume runs/RUN")
-    need = os.path.getsize(kept) if os.path.exists(kept) and what != "the model" else written
+    replaced = partial.removesuffix(".tmp")  # its last version is about the size this one needs
+    need = os.path.getsize(replaced) if partial and os.path.exists(replaced) else written
     room = (f"{'about' if need > written else 'more than'} {need / 1e6:.2f} MB needed, " if need else "") + \
         f"{shutil.disk_usage(run_dir or '.').free / 1e6:.2f} MB free"
     message = f"could not write {what}{f' to {partial}' if partial else ''} ({cause.strerror}; {room}): {intact}"

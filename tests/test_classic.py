@@ -7,7 +7,6 @@ import re
 import numpy as np
 import pytest
 import torch
-import tyro
 from helpers import CountingEnv, run_dirs, run_script, scalars
 
 SCRIPTS = ["dqn.py", "dqn_polyak.py"]  # listed, not globbed: a script that goes missing fails its tests
