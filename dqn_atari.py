@@ -4,6 +4,7 @@
 # transition, 7 GB for 1M) and rebuilds the 4-frame stacks when it samples.
 # Run `python dqn_atari.py --help` for the flags; README.md explains the algorithm and the logs.
 import errno
+import itertools
 import os
 import random
 import shutil
@@ -44,7 +45,9 @@ class Args:
     bf16: bool = False  # if toggled, gradient steps compute in bfloat16 autocast (fp32 weights, Adam): see README's Speed
     capture_video: bool = False  # if toggled, records videos of the first environment's episodes to `videos/{run}/`
     save_model: bool = False  # if toggled, saves the model to `runs/{run}/{exp_name}.pt` and then evaluates it
-    eval_episodes: int = 10  # the number of episodes the saved model is evaluated for (at ε = end_e)
+    eval_episodes: int = 10  # the number of episodes of an evaluation (of the saved model, or periodic)
+    eval_frequency: int = 0  # the environment steps between evaluations during training (0: none) (~1 ms a step here)
+    eval_epsilon: float | None = None  # the epsilon of evaluations (None: end_e)
     eval_only: bool = False  # if toggled, trains nothing: evaluates the model at `--model-path`
     model_path: str = ""  # a model saved by `--save-model` (or a checkpoint), for `--eval-only`
     checkpoint_frequency: int = 250000  # steps between checkpoints to `runs/{run}/checkpoint.pt`, and at the end (0: none)
@@ -65,6 +68,7 @@ class Args:
     start_e: float = 1.0  # the starting epsilon for exploration
     end_e: float = 0.01  # the final epsilon for exploration
     exploration_fraction: float = 0.10  # the fraction of `total_timesteps` over which epsilon falls to end_e
+    double_dqn: bool = False  # if toggled, Double DQN: the online network picks the next action, θ⁻ values it
     learning_starts: int = 80000  # the environment step at which learning starts
     train_frequency: int = 4  # the environment steps between gradient steps
 
@@ -174,11 +178,13 @@ def select_actions(q_network, obs, epsilon: float, n_actions: int, rng: np.rando
     return actions
 
 
-def td_update(q_network, target_network, optimizer, batch, gamma: float, bf16: bool):
+def td_update(q_network, target_network, optimizer, batch, gamma: float, double_dqn: bool, bf16: bool):
     obs, actions, rewards, next_obs, dones = batch
     with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=bf16):  # bf16 math, fp32 weights and Adam
-        with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ⁻
-            td_target = rewards + gamma * target_network(next_obs).float().max(dim=1).values * (1 - dones)
+        with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ or θ⁻
+            next_q = target_network(next_obs).float()  # Double DQN: θ picks the next action, θ⁻ values it
+            next_action = (q_network(next_obs) if double_dqn else next_q).argmax(dim=1, keepdim=True)
+            td_target = rewards + gamma * next_q.gather(1, next_action).squeeze(1) * (1 - dones)
         q_values = q_network(obs).float().gather(1, actions.unsqueeze(1)).squeeze(1)
     loss = F.mse_loss(q_values, td_target)
     optimizer.zero_grad(set_to_none=True)
@@ -259,26 +265,36 @@ def make_env(env_id: str, idx: int, capture_video: bool, run_name: str):
 
 def make_envs(args: Args, run_name: str, num_envs: int):
     envs = gym.vector.SyncVectorEnv([make_env(args.env_id, i, args.capture_video, run_name) for i in range(num_envs)])
-    # The loop relies on NEXT_STEP autoreset: an ended sub-env is reset on the following step.
-    if envs.metadata.get("autoreset_mode") != gym.vector.AutoresetMode.NEXT_STEP:
-        require(False, f"the vector env's autoreset mode is {envs.metadata.get('autoreset_mode')}, expected NEXT_STEP.")
+    mode = envs.metadata.get("autoreset_mode")  # the loop relies on NEXT_STEP: an ended sub-env resets on the next step
+    require(mode == gym.vector.AutoresetMode.NEXT_STEP, f"the vector env's autoreset mode is {mode}, expected NEXT_STEP.")
     return envs
 
 
-def evaluate(q_network, args: Args, run_name: str) -> list[float]:
-    envs = make_envs(args, f"{run_name}-eval", 1)
-    rng = np.random.default_rng(args.seed + 100)  # evaluation draws apart from training's
-    obs, _ = envs.reset(seed=args.seed + 100)
-    returns = []
+@torch.no_grad()
+def evaluate(q_network, args: Args, run_name: str) -> tuple[list, dict]:
+    """Episodes on an env and a generator of their own (training's stay untouched): the returns, and the eval/ means.
+    Their gap is the overestimation: q_estimate = max_a Q(s, a), discounted_return = the G = Σ γ^k r that followed."""
+    envs, rng = make_envs(args, f"{run_name}-eval", 1), np.random.default_rng(args.seed + 100)
+    obs, epsilon = envs.reset(seed=args.seed + 100)[0], args.end_e if args.eval_epsilon is None else args.eval_epsilon
+    returns, lengths, estimates, discounted, episode = [], [], [], [], []  # episode: this episode's rewards
     while len(returns) < args.eval_episodes:
-        obs, _, _, _, infos = envs.step(select_actions(q_network, obs, args.end_e, envs.single_action_space.n, rng))
-        if "episode" in infos:
-            returns += infos["episode"]["r"][infos["_episode"]].tolist()
+        q = q_network(torch.as_tensor(obs, device=q_network.layers[0].weight.device))
+        action = rng.integers(q.shape[1], size=1) if rng.random() < epsilon else q.argmax(dim=1).cpu().numpy()
+        obs, rewards, terminations, truncations, infos = envs.step(action)
+        estimates.append(q.max().item())
+        episode.append(float(rewards[0]))
+        if "episode" in infos:  # on Atari at the end of a game (all lives), unclipped
+            returns, lengths = returns + infos["episode"]["r"].tolist(), lengths + infos["episode"]["l"].tolist()
+        if terminations[0] or truncations[0]:
+            discounted += list(itertools.accumulate(episode[::-1], lambda g, r: r + args.gamma * g))[::-1]
+            cut = truncations[0] * min(len(episode), round(1 / max(1 - args.gamma, 1e-9)))  # G cut short there
+            del estimates[len(estimates) - cut:], discounted[len(discounted) - cut:]
+            obs, episode = envs.step(action)[0], []  # NEXT_STEP autoreset: this step only resets
     envs.close()
-    returns = returns[: args.eval_episodes]
-    print(f"eval on {args.env_id}: mean return {np.mean(returns):.2f} ± {np.std(returns):.2f} over {len(returns)} "
-          f"episodes: {[round(r, 2) for r in returns]}")
-    return returns
+    print(("\r\033[K" if sys.stdout.isatty() else "") + f"eval on {args.env_id}: mean return {np.mean(returns):.2f} ± "
+          f"{np.std(returns):.2f} over {len(returns)} episodes: {[round(r, 2) for r in returns]}", flush=True)
+    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates, discounted_return=discounted)
+    return returns, {tag: float(np.mean(x)) if x else float("nan") for tag, x in tags.items()}
 
 
 # ---------------------------------------------------------------- main: set up, then the training loop
@@ -298,7 +314,7 @@ def main(args: Args):
     q_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     if model is not None:
         q_network.load_state_dict(model["q_network"])
-        return dict(q_network=q_network, eval_returns=evaluate(q_network, args, run_name))
+        return dict(q_network=q_network, eval_returns=evaluate(q_network, args, run_name)[0])
     envs = make_envs(args, run_name, args.num_envs)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=device.type in ("cpu", "cuda"))
     target_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
@@ -306,15 +322,15 @@ def main(args: Args):
     replay_buffer = ReplayBuffer(args.buffer_size, args.num_envs, device)
     parts = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer)
     global_step, exploration_steps, learning_starts = 0, args.exploration_fraction * args.total_timesteps, args.learning_starts
-    recent_returns = deque(maxlen=20)  # for the progress line
+    recent_returns, best = deque(maxlen=20), dict(value=-np.inf, step=0)  # the progress line's; the best evaluation
     if checkpoint is not None:
-        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, recent_returns, args)
+        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, recent_returns, best, args)
     checkpoint = None  # let the memory-mapped file go
     writer, start = open_log(args, run_name, global_step, device), (time.time(), global_step)
 
     def save():
         save_checkpoint(f"runs/{run_name}/checkpoint.pt", parts, args, run_name=run_name, global_step=global_step,
-                        exploration_steps=exploration_steps, recent_returns=list(recent_returns), rng=rng)
+                        exploration_steps=exploration_steps, recent_returns=list(recent_returns), best=best, rng=rng)
 
     with Interrupt() as interrupt:
         obs, _ = envs.reset(seed=args.seed + global_step)  # a resume starts new episodes, seeded apart
@@ -335,9 +351,12 @@ def main(args: Args):
             if global_step > learning_starts:
                 for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
                     batch = replay_buffer.sample(args.batch_size, rng)
-                    loss, q_values = td_update(q_network, target_network, optimizer, batch, args.gamma, args.bf16)
+                    loss, q_values = td_update(q_network, target_network, optimizer, batch, args.gamma, args.double_dqn, args.bf16)
                 for _ in range(crossings(global_step, args.num_envs, args.target_network_frequency)):
                     update_target(target_network, q_network, args.tau)
+            if args.eval_frequency and (crossings(global_step, args.num_envs, args.eval_frequency) or
+                                        global_step >= args.total_timesteps):  # and at the end
+                log_evaluation(writer, q_network, args, run_name, global_step, best)
             if crossings(global_step, args.num_envs, 100):
                 log_step(writer, args, global_step, start, recent_returns, epsilon, loss, q_values)
             if args.checkpoint_frequency and crossings(global_step, args.num_envs, args.checkpoint_frequency):
@@ -348,14 +367,13 @@ def main(args: Args):
             save()  # the last step's checkpoint, unless the loop has just written it
     log_step(writer, args, global_step, start, recent_returns)
     envs.close()
+    if args.save_model and not interrupt.signum:
+        save_model(q_network, args, run_name, writer)
+    writer.close()
     if interrupt.signum:
-        writer.close()
         print(f"checkpoint written at step {global_step:,}; resume with: "
               f"python {SCRIPT} --resume runs/{run_name}/checkpoint.pt", flush=True)
         raise SystemExit(128 + interrupt.signum)
-    if args.save_model:
-        save_model(q_network, args, run_name, writer)
-    writer.close()
     return dict(run_name=run_name, **parts)  # what was trained, for tests and notebooks that call main()
 
 
@@ -368,13 +386,12 @@ def require(condition, message: str):
 CHECKS = [  # (flags, holds when the value is valid, what the value must be)
     ("total_timesteps num_envs buffer_size batch_size target_network_frequency train_frequency eval_episodes",
      lambda v: v > 0, "a positive integer"),
-    ("checkpoint_frequency", lambda v: v >= 0, "0 (no checkpoints) or more"),
-    ("torch_threads", lambda v: v >= 0, "0 (torch's default) or more"),
+    ("checkpoint_frequency eval_frequency torch_threads", lambda v: v >= 0, "0 or more"),
     ("learning_rate", lambda v: 0 < v < float("inf"), "a positive number"),  # written so that nan fails too
     ("seed", lambda v: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
     ("exp_name", lambda v: v not in ("", ".", "..") and not {"/", "\0"} & set(v), "a file name (no '/')"),
     ("exploration_fraction tau", lambda v: 0 < v <= 1, "in (0, 1]"),
-    ("gamma start_e end_e", lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("gamma start_e end_e eval_epsilon", lambda v: v is None or 0 <= v <= 1, "in [0, 1]"),
 ]
 
 
@@ -450,10 +467,11 @@ def load(path: str, flag: str) -> dict:
     return saved
 
 
-# On a resume these flags come from the command line, --total-timesteps defaults to the checkpoint's (and may be
-# raised), and every other flag is the algorithm or a shape, fixed by the checkpoint.
-RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_episodes", "eval_only", "model_path",
-             "checkpoint_frequency", "checkpoint_buffer", "skip_failed_checkpoints", "resume", "torch_deterministic"}
+# On a resume these flags come from the command line; --total-timesteps (which may only be raised) and the
+# evaluation's flags default to the checkpoint's; every other flag is the algorithm or a shape, fixed by it.
+RUN_FLAGS = set("cuda torch_threads bf16 capture_video save_model eval_only model_path checkpoint_frequency "
+                "checkpoint_buffer skip_failed_checkpoints resume torch_deterministic".split())
+CHANGEABLE = {"total_timesteps", "eval_frequency", "eval_episodes", "eval_epsilon"}
 
 
 def parse_args(argv=None) -> Args:
@@ -471,7 +489,7 @@ def parse_args(argv=None) -> Args:
 def check_saved(args: Args, saved: dict, flag: str) -> dict:
     """A resumed run keeps the checkpoint's algorithm and shapes; a model is evaluated on its environment and network."""
     resume, what = flag == "--resume", "checkpoint" if flag == "--resume" else "model"
-    fixed = saved["args"].keys() - RUN_FLAGS - {"total_timesteps"} if resume else {"env_id", "hidden_sizes"}
+    fixed = saved["args"].keys() - RUN_FLAGS - CHANGEABLE if resume else {"env_id", "hidden_sizes"}
     why = "a resumed run keeps its algorithm and shapes" if resume else "a model is evaluated where it was trained"
     for name in fixed & saved["args"].keys():
         require(getattr(args, name) == saved["args"][name], f"--{name.replace('_', '-')} {getattr(args, name)} differs "
@@ -528,7 +546,7 @@ def write_failed(error: Exception, what: str, partial: str = "", keep_going: boo
         require(False, message + ".")
 
 
-def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_returns: deque, args: Args):
+def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_returns: deque, best: dict, args: Args):
     """Puts a checkpoint's weights, optimizer, memory (if it has one) and random states back; returns the step, the
     ε schedule's length (a resume that extends the run keeps it) and the step learning starts at."""
     for name, part in parts.items():
@@ -542,6 +560,7 @@ def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_retu
     if checkpoint["cuda_rng"]:
         torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
     recent_returns.extend(checkpoint["recent_returns"])
+    best.update(checkpoint.get("best", {}))
     step = checkpoint["global_step"]  # without its memory a resumed run fills it again before learning
     return step, checkpoint["exploration_steps"], args.learning_starts + step * (checkpoint.get("replay_buffer") is None)
 
@@ -626,8 +645,19 @@ def save_model(q_network, args: Args, run_name: str, writer):
     model_path = f"runs/{run_name}/{args.exp_name}.pt"
     write(model_path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
     print(f"model saved to {model_path}")
-    for idx, episodic_return in enumerate(evaluate(q_network, args, run_name)):
-        writer.add_scalar("eval/episodic_return", episodic_return, idx)
+    if not args.eval_frequency:  # CleanRL's final evaluation: each episode at steps 0, 1, ... (else the loop's last one)
+        for idx, episodic_return in enumerate(evaluate(q_network, args, run_name)[0]):
+            writer.add_scalar("eval/episodic_return", episodic_return, idx)
+
+
+def log_evaluation(writer, q_network, args: Args, run_name: str, global_step: int, best: dict):
+    means = evaluate(q_network, args, run_name)[1]
+    for tag, value in means.items():
+        writer.add_scalar(f"eval/{tag}", value, global_step)
+    if means["episodic_return"] > best["value"]:
+        best.update(value=means["episodic_return"], step=global_step)
+        write(f"runs/{run_name}/{args.exp_name}_best.pt", dict(script=SCRIPT, network=NETWORK, args=asdict(args),
+              q_network=q_network.state_dict(), best=best), f"the best model (step {global_step:,})")
 
 
 class VideoRecorder(gym.Wrapper):

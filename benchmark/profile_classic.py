@@ -69,23 +69,23 @@ def main():
     print(f"replay sample of {args.batch_size}:                            {per_call(lambda: memory.sample(128, rng)):7.1f} µs")
     for name, kwargs in (("Adam", {}), ("Adam(foreach=True)", {"foreach": True}), ("Adam(fused=True), dqn.py", {"fused": True})):
         optimizer = torch.optim.Adam(q.parameters(), lr=args.learning_rate, **kwargs)
-        print(f"gradient step, {name:<25}: {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+        print(f"gradient step, {name:<25}: {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99, False), 1000):7.1f} µs")
     hand = copy.deepcopy(q)
     hand_optimizer = torch.optim.Adam(hand.parameters(), lr=args.learning_rate, fused=True)
-    dqn.td_update(q, target, optimizer, batch, 0.99)
+    dqn.td_update(q, target, optimizer, batch, 0.99, False)
     hand_written_td_update(hand, target, hand_optimizer, batch, 0.99)
     assert all(torch.equal(a.grad, b.grad) for a, b in zip(q.parameters(), hand.parameters()))
     print(f"gradient step, fused, hand-written gradient: "
           f"{per_call(lambda: hand_written_td_update(hand, target, hand_optimizer, batch, 0.99), 1000):7.1f} µs")
     torch.set_num_threads(2)
-    print(f"gradient step, fused, two torch threads    : {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+    print(f"gradient step, fused, two torch threads    : {per_call(lambda: dqn.td_update(q, target, optimizer, batch, 0.99, False), 1000):7.1f} µs")
     torch.set_num_threads(1)
     if "--compile" in sys.argv:  # slow: compiles with the C++ toolchain
         compiled = torch.compile(dqn.td_update)
         start = time.perf_counter()
-        compiled(q, target, optimizer, batch, 0.99)
+        compiled(q, target, optimizer, batch, 0.99, False)
         print(f"torch.compile(td_update): first call (compiling) {time.perf_counter() - start:.1f} s")
-        print(f"gradient step, fused, compiled            : {per_call(lambda: compiled(q, target, optimizer, batch, 0.99), 1000):7.1f} µs")
+        print(f"gradient step, fused, compiled            : {per_call(lambda: compiled(q, target, optimizer, batch, 0.99, False), 1000):7.1f} µs")
 
     # the pieces as the loop runs them: acting at ε = 0.05, a real vector env, storing, a gradient step every 10;
     # twice, acting with the numpy forward dqn.py uses on a CPU and with the torch one, alternately
@@ -111,7 +111,7 @@ def main():
                 autoreset, obs = terminations | truncations, next_obs
                 t3 = time.perf_counter()
                 if step % 10 == 0:
-                    dqn.td_update(q, target, optimizer, memory.sample(128, rng), 0.99)
+                    dqn.td_update(q, target, optimizer, memory.sample(128, rng), 0.99, False)
                 spent[name] += [t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3]
     for name, times in spent.items():
         times = times / (4 * n) * 1e6

@@ -37,7 +37,7 @@ frame = rng.integers(0, 255, (1, 4, 84, 84), dtype=np.uint8)
 start = time.time()
 for i in range(1_000_000):
     buffer.add(np.zeros(1), np.zeros(1), frame, np.zeros(1, bool), np.array([i % 1000 == 0]))
-dqn_atari.td_update(q, t, opt, buffer.sample(32, rng), 0.99, False)
+dqn_atari.td_update(q, t, opt, buffer.sample(32, rng), 0.99, False, False)
 print(f"{{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f}} {{buffer.frames.nbytes / 1e9:.2f}} {{time.time() - start:.0f}}")
 """
 
