@@ -46,7 +46,7 @@ class Args:
     capture_video: bool = False  # if toggled, records videos of the first environment's episodes to `videos/{run}/`
     save_model: bool = False  # if toggled, saves the model to `runs/{run}/{exp_name}.pt` and then evaluates it
     eval_episodes: int = 10  # the number of episodes of an evaluation (of the saved model, or periodic)
-    eval_frequency: int = 0  # the environment steps between evaluations during training (0: none) (~1 ms a step here)
+    eval_frequency: int = 0  # the environment steps between evaluations during training (0: none); 2 ms a step on 2 vCPUs
     eval_epsilon: float | None = None  # the epsilon of evaluations (None: end_e)
     eval_only: bool = False  # if toggled, trains nothing: evaluates the model at `--model-path`
     model_path: str = ""  # a model saved by `--save-model` (or a checkpoint), for `--eval-only`

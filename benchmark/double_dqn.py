@@ -82,6 +82,7 @@ def main():
              "over all evaluations of the run.", "",
              "| env | experiment | seeds | last evaluation | last 20 training episodes | seeds below 475 (last evaluation) "
              "| gap at the end | gap over the run | wall time a run |", "|---|---|---|---|---|---|---|---|---|"]
+    per_seed = []
     for env_id in cli.envs:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for (exp, _), color in zip(EXPERIMENTS.items(), ("tab:blue", "tab:red")):
@@ -92,6 +93,8 @@ def main():
             last_train = [r["charts/episodic_return"][-20:, 1].mean() for r in found]
             gap = [r["eval/q_estimate"][:, 1] - r["eval/discounted_return"][:, 1] for r in found]
             below = f"{sum(v < 475 for v in last_eval)} of {len(found)}" if env_id == "CartPole-v1" else "–"
+            per_seed.append(f"- {env_id} {exp}: last evaluation {', '.join(f'{v:.1f}' for v in last_eval)}; last 20 "
+                            f"training episodes {', '.join(f'{v:.1f}' for v in last_train)}")
             lines.append(f"| {env_id} | {exp} | {len(found)} | {mean_std(last_eval)} | {mean_std(last_train)} | {below} "
                          f"| {mean_std([g[-1] for g in gap])} | {mean_std([np.nanmean(g) for g in gap])} "
                          f"| {np.mean([r['wall'] for r in found]):.0f} s |")
@@ -109,6 +112,7 @@ def main():
         fig.tight_layout()
         fig.savefig(os.path.join(cli.out, f"{env_id}_overestimation.png"), dpi=100)
         plt.close(fig)
+    lines += ["", f"Per seed ({cli.seeds[0]}–{cli.seeds[-1]}, in order):", *per_seed]
     with open(os.path.join(cli.out, "double_dqn.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))
