@@ -1,0 +1,169 @@
+"""This project side by side with CleanRL 1.2.0, on this machine, in one invocation.
+
+    python benchmark/compare.py --what speed       # CartPole-v1 500k steps and Breakout 7k steps, 3 pairs each
+    python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000
+    python benchmark/compare.py --what returns     # CartPole-v1, Acrobot-v1, MountainCar-v0, seeds 1-3, 500k steps
+
+The reference is installed by this script from the package registry, the first time, into the git-ignored
+benchmark/.venvs/cleanrl-1.2.0: CleanRL 1.2.0 (`--no-deps --ignore-requires-python`: it declares Python < 3.11)
+with what its dqn.py and dqn_atari.py import, at versions that work together (gymnasium 0.29.1, the API those
+scripts were written for; ale-py 0.10.2; stable-baselines3 2.3.2 for their replay memory and Atari wrappers;
+numpy 1.26.4) and the same torch as ours, so that both run the same kernels.
+
+speed: pairs of runs, ours then CleanRL's, one after the other (never two at once), with the same flags and
+thread settings: CartPole-v1 with both scripts' defaults and OMP_NUM_THREADS=1 (one thread is our default),
+Breakout with learning from step 1,000 (so 6,000 of 7,000 steps learn), a 100k memory and torch's default
+threads. Each pair's wall time (the whole process, start-up included) and learning-phase SPS (from the
+wall-clock times of the runs' own charts/SPS points), and the median ratio over the pairs.
+returns: both programs on the classic-control grid with their defaults, two runs at a time, then each run's
+final return (the mean of its last 20 episodes), mean ± std over seeds, beside CleanRL's published figure.
+Outputs go to benchmark/results/compare_{speed,returns}.txt; run on an otherwise idle machine.
+"""
+import argparse
+import glob
+import os
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from machine import machine  # benchmark/machine.py, beside this script
+from plot import CLEANRL  # CleanRL's published results, by (env, experiment)
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+VENV = os.path.join(HERE, ".venvs", "cleanrl-1.2.0")
+PACKAGES = ["torch==2.13.0", "gymnasium==0.29.1", "numpy==1.26.4", "stable-baselines3==2.3.2", "ale-py==0.10.2",
+            "opencv-python==4.10.0.84", "tensorboard==2.22.0", "setuptools"]  # setuptools: 1.2.0 imports distutils
+WORK = os.path.join(HERE, "results", "work", "compare")
+
+
+def cleanrl_python() -> str:
+    python = os.path.join(VENV, "bin", "python")
+    if not os.path.exists(os.path.join(VENV, ".complete")):
+        print(f"installing CleanRL 1.2.0 into {os.path.relpath(VENV, ROOT)} (once)", flush=True)
+        subprocess.run([sys.executable, "-m", "venv", VENV], check=True)
+        subprocess.run([python, "-m", "pip", "install", "-q", *PACKAGES], check=True)
+        subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", "--ignore-requires-python", "cleanrl==1.2.0"],
+                       check=True)
+        open(os.path.join(VENV, ".complete"), "w").close()
+    return python
+
+
+def command(program: str, script: str, flags: list[str]) -> list[str]:
+    """The same run in either program (CleanRL's scripts take booleans as `--cuda False`)."""
+    if program == "ours":
+        return [sys.executable, os.path.join(ROOT, f"{script}.py"), "--no-cuda", *flags]
+    # ale-py 0.10 registers its games when imported, which gymnasium 0.29 does not do: import it, then run the script
+    launch = f"import runpy{', ale_py' if script == 'dqn_atari' else ''}; runpy.run_module('cleanrl.{script}', " \
+             "run_name='__main__', alter_sys=True)"
+    return [cleanrl_python(), "-c", launch, "--cuda", "False", *flags]
+
+
+def timed_run(program: str, script: str, flags: list[str], cwd: str, threads: int | None) -> tuple[float, str]:
+    """Runs one program to the end in `cwd`; returns its wall time and its run directory."""
+    os.makedirs(cwd, exist_ok=True)
+    before = set(glob.glob(os.path.join(cwd, "runs", "*")))
+    env = dict(os.environ, **({"OMP_NUM_THREADS": str(threads)} if threads else {}))
+    if not threads:
+        env.pop("OMP_NUM_THREADS", None)
+    start = time.perf_counter()
+    with open(os.path.join(cwd, f"{program}.log"), "a") as log:
+        subprocess.run(command(program, script, flags), cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                       check=True)
+    seconds = time.perf_counter() - start
+    (run_dir,) = set(glob.glob(os.path.join(cwd, "runs", "*"))) - before
+    return seconds, run_dir
+
+
+def scalars(run_dir: str, tag: str) -> list:
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    return acc.Scalars(tag) if tag in acc.Tags()["scalars"] else []
+
+
+def learning_sps(run_dir: str, learning_starts: int) -> float:
+    """Steps per second between the first and last charts/SPS points past learning_starts + 1000 (both programs
+    log one every 100 steps while learning; the first thousand are left to warm up)."""
+    points = [(e.step, e.wall_time) for e in scalars(run_dir, "charts/SPS") if e.step > learning_starts + 1000]
+    return (points[-1][0] - points[0][0]) / (points[-1][1] - points[0][1])
+
+
+def speed(cli, out):
+    cases = [("CartPole-v1", "dqn", ["--total-timesteps", str(cli.cartpole_steps)], 1, 10000),
+             ("BreakoutNoFrameskip-v4", "dqn_atari",
+              ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", str(cli.atari_steps), "--learning-starts",
+               "1000", "--buffer-size", "100000"], None, 1000)]
+    for env_id, script, flags, threads, learning_starts in cases:
+        out(f"\n{script}.py on {env_id}: {' '.join(flags)}; OMP_NUM_THREADS={threads or 'unset (torch default)'}")
+        out("pair | ours: wall s, learning SPS | CleanRL: wall s, learning SPS | ratio of wall times, of SPS")
+        ratios, sps_ratios = [], []
+        for pair in range(1, cli.pairs + 1):
+            results = {}
+            for program in ("ours", "cleanrl"):  # ours, theirs, ours, theirs, ...
+                seconds, run_dir = timed_run(program, script, flags, os.path.join(WORK, "speed", program), threads)
+                results[program] = seconds, learning_sps(run_dir, learning_starts)
+            (ours, ours_sps), (theirs, theirs_sps) = results["ours"], results["cleanrl"]
+            ratios.append(theirs / ours)
+            sps_ratios.append(ours_sps / theirs_sps)
+            out(f"{pair} | {ours:.1f}, {ours_sps:,.0f} | {theirs:.1f}, {theirs_sps:,.0f} | "
+                f"{ratios[-1]:.2f}×, {sps_ratios[-1]:.2f}×")
+        out(f"median over {cli.pairs} pairs: ours is {statistics.median(ratios):.2f}× faster in wall time, "
+            f"{statistics.median(sps_ratios):.2f}× in learning-phase SPS")
+
+
+def returns(cli, out):
+    envs, seeds = ["CartPole-v1", "Acrobot-v1", "MountainCar-v0"], [1, 2, 3]
+    jobs = [(program, env_id, seed) for env_id in envs for seed in seeds for program in ("ours", "cleanrl")]
+
+    def one(job):
+        program, env_id, seed = job
+        cwd, done = os.path.join(WORK, "returns", program), os.path.join(WORK, "returns", program, f"{env_id}__{seed}.done")
+        if not os.path.exists(done):
+            seconds, run_dir = timed_run(program, "dqn", ["--env-id", env_id, "--seed", str(seed)], cwd, 1)
+            with open(done, "w") as f:
+                f.write(f"{run_dir}\n{seconds:.1f}\n")
+        run_dir, seconds = open(done).read().split()
+        return job, [e.value for e in scalars(run_dir, "charts/episodic_return")][-20:], float(seconds)
+
+    with ThreadPoolExecutor(cli.workers) as pool:
+        finals = {job: (np.mean(last), seconds) for job, last, seconds in pool.map(one, jobs)}
+    out(f"\nfinal return (mean ± std over seeds {seeds} of each run's last-20-episode mean), both programs' dqn.py "
+        f"defaults, 500k steps, seed by seed ({cli.workers} runs at a time: the wall times are no speed figure)")
+    out("| env | this project's dqn.py | CleanRL 1.2.0 dqn.py, run here | CleanRL published (3 seeds) |")
+    out("|---|---|---|---|")
+    for env_id in envs:
+        cells = []
+        for program in ("ours", "cleanrl"):
+            values = [finals[(program, env_id, seed)][0] for seed in seeds]
+            cells.append(f"{np.mean(values):.2f} ± {np.std(values):.2f} ({', '.join(f'{v:.1f}' for v in values)})")
+        out(f"| {env_id} | {cells[0]} | {cells[1]} | {CLEANRL.get((env_id, 'dqn'), '')} |")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--what", choices=["speed", "returns"], required=True)
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--cartpole-steps", type=int, default=500000)
+    parser.add_argument("--atari-steps", type=int, default=7000)
+    parser.add_argument("--workers", type=int, default=2, help="returns: runs at a time")
+    parser.add_argument("--out", default=None, help="default: benchmark/results/compare_{what}.txt")
+    cli = parser.parse_args()
+    cleanrl_python()
+    path = cli.out or os.path.join(HERE, "results", f"compare_{cli.what}.txt")
+    with open(path, "w") as f:
+        def out(line):
+            print(line, flush=True)
+            f.write(line + "\n")
+            f.flush()
+
+        out(f"# python benchmark/compare.py {' '.join(sys.argv[1:])}, {time.strftime('%Y-%m-%d')}")
+        out(f"machine: {machine()}")
+        {"speed": speed, "returns": returns}[cli.what](cli, out)
+
+
+if __name__ == "__main__":
+    main()
