@@ -63,8 +63,10 @@ def command(program: str, script: str, flags: list[str]) -> list[str]:
     return [cleanrl_python(), "-c", launch, "--cuda", "False", *flags]
 
 
-def timed_run(program: str, script: str, flags: list[str], cwd: str, threads: int | None) -> tuple[float, str]:
-    """Runs one program to the end in `cwd`; returns its wall time and its run directory."""
+def timed_run(program: str, script: str, flags: list[str], cwd: str, threads: int | None,
+              name: str = "") -> tuple[float, str]:
+    """Runs one program to the end in `cwd`; returns its wall time and its run directory (the new one whose
+    name starts with `name`: another run may be going on in the same directory)."""
     os.makedirs(cwd, exist_ok=True)
     before = set(glob.glob(os.path.join(cwd, "runs", "*")))
     env = dict(os.environ, **({"OMP_NUM_THREADS": str(threads)} if threads else {}))
@@ -75,7 +77,8 @@ def timed_run(program: str, script: str, flags: list[str], cwd: str, threads: in
         subprocess.run(command(program, script, flags), cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT,
                        check=True)
     seconds = time.perf_counter() - start
-    (run_dir,) = set(glob.glob(os.path.join(cwd, "runs", "*"))) - before
+    (run_dir,) = [d for d in set(glob.glob(os.path.join(cwd, "runs", "*"))) - before
+                  if os.path.basename(d).startswith(name)]
     return seconds, run_dir
 
 
@@ -123,7 +126,8 @@ def returns(cli, out):
         program, env_id, seed = job
         cwd, done = os.path.join(WORK, "returns", program), os.path.join(WORK, "returns", program, f"{env_id}__{seed}.done")
         if not os.path.exists(done):
-            seconds, run_dir = timed_run(program, "dqn", ["--env-id", env_id, "--seed", str(seed)], cwd, 1)
+            seconds, run_dir = timed_run(program, "dqn", ["--env-id", env_id, "--seed", str(seed)], cwd, 1,
+                                         f"{env_id}__dqn__{seed}__")
             with open(done, "w") as f:
                 f.write(f"{run_dir}\n{seconds:.1f}\n")
         run_dir, seconds = open(done).read().split()
@@ -132,7 +136,7 @@ def returns(cli, out):
     with ThreadPoolExecutor(cli.workers) as pool:
         finals = {job: (np.mean(last), seconds) for job, last, seconds in pool.map(one, jobs)}
     out(f"\nfinal return (mean ± std over seeds {seeds} of each run's last-20-episode mean), both programs' dqn.py "
-        f"defaults, 500k steps, seed by seed ({cli.workers} runs at a time: the wall times are no speed figure)")
+        f"defaults, 500k steps, {cli.workers} runs at a time; each seed's in parentheses")
     out("| env | this project's dqn.py | CleanRL 1.2.0 dqn.py, run here | CleanRL published (3 seeds) |")
     out("|---|---|---|---|")
     for env_id in envs:
