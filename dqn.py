@@ -214,10 +214,10 @@ def evaluate(q_network, args: Args, run_name: str) -> tuple[list, dict]:
     obs, epsilon = envs.reset(seed=args.seed + 100)[0], args.end_e if args.eval_epsilon is None else args.eval_epsilon
     returns, lengths, estimates, discounted, episode = [], [], [], [], []  # episode: this episode's rewards
     while len(returns) < args.eval_episodes:
-        q = q_network(torch.as_tensor(obs, dtype=torch.float32, device=q_network.layers[0].weight.device))
-        action = rng.integers(q.shape[1], size=1) if rng.random() < epsilon else q.argmax(dim=1).cpu().numpy()
+        q = q_network(torch.as_tensor(obs, dtype=torch.float32, device=q_network.layers[0].weight.device))[0].cpu().numpy()
+        action = rng.integers(len(q), size=1) if rng.random() < epsilon else q.argmax(keepdims=True)
         obs, rewards, terminations, truncations, infos = envs.step(action)
-        estimates.append(q.max().item())
+        estimates.append(float(q.max()))
         episode.append(float(rewards[0]))
         if "episode" in infos:
             returns, lengths = returns + infos["episode"]["r"].tolist(), lengths + infos["episode"]["l"].tolist()

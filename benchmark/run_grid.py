@@ -57,9 +57,9 @@ def steps_logged(run_dir: str) -> int:
     return acc.Scalars("charts/SPS")[-1].step if "charts/SPS" in acc.Tags()["scalars"] else 0
 
 
-def exp_name(opts) -> str:
+def exp_name(opts, script: str) -> str:
     flags = shlex.split(opts.flags)
-    return flags[flags.index("--exp-name") + 1] if "--exp-name" in flags else None
+    return flags[flags.index("--exp-name") + 1] if "--exp-name" in flags else script[:-3]
 
 
 def run_log(root: str, env_id: str, exp: str, seed: int) -> str:
@@ -68,14 +68,14 @@ def run_log(root: str, env_id: str, exp: str, seed: int) -> str:
 
 def complete(job, opts) -> bool:
     script, env_id, seed = job
-    run_dir = existing_run(opts.root, env_id, exp_name(opts) or script[:-3], seed)
+    run_dir = existing_run(opts.root, env_id, exp_name(opts, script), seed)
     return bool(run_dir) and steps_logged(run_dir) >= total_steps(script, shlex.split(opts.flags))
 
 
 def run(job, opts):
     script, env_id, seed = job
     flags = shlex.split(opts.flags)
-    exp = exp_name(opts) or script[:-3]
+    exp = exp_name(opts, script)
     run_dir = existing_run(opts.root, env_id, exp, seed)
     name = f"{script} {env_id} seed {seed}"
     cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", env_id, "--seed", str(seed), *flags]
@@ -149,7 +149,7 @@ def slurm(jobs, opts) -> int:
     for i in failed:
         script, env_id, seed = jobs[i]
         print(f"  FAILED: {script} {env_id} seed {seed}: task log {folder}/{job_id}_{i}.log, run log "
-              f"{run_log(opts.root, env_id, exp_name(opts) or script[:-3], seed)}")
+              f"{run_log(opts.root, env_id, exp_name(opts, script), seed)}")
     return 1 if failed else 0
 
 
