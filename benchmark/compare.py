@@ -3,6 +3,7 @@
     python benchmark/compare.py --what speed       # CartPole-v1 500k steps and Breakout 7k steps, 3 pairs each
     python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000
     python benchmark/compare.py --what returns     # CartPole-v1, Acrobot-v1, MountainCar-v0, seeds 1-3, 500k steps
+    python benchmark/compare.py --what atari-returns   # Breakout, seed 1, README's 250k-step schedule (~80 min)
 
 The reference is installed by this script from the package registry, the first time, into the git-ignored
 benchmark/.venvs/cleanrl-1.2.0: CleanRL 1.2.0 (`--no-deps --ignore-requires-python`: it declares Python < 3.11)
@@ -17,6 +18,8 @@ threads. Each pair's wall time (the whole process, start-up included) and learni
 wall-clock times of the runs' own charts/SPS points), and the median ratio over the pairs.
 returns: both programs on the classic-control grid with their defaults, two runs at a time, then each run's
 final return (the mean of its last 20 episodes), mean ± std over seeds, beside CleanRL's published figure.
+atari-returns: both programs' dqn_atari.py on Breakout, seed 1, with the same flags (README's 250k-step schedule,
+fp32 since CleanRL has no bf16), both at once with one thread each; the mean of the last 100 episodes.
 Outputs go to benchmark/results/compare_{speed,returns}.txt; run on an otherwise idle machine.
 """
 import argparse
@@ -147,17 +150,46 @@ def returns(cli, out):
         out(f"| {env_id} | {cells[0]} | {cells[1]} | {CLEANRL.get((env_id, 'dqn'), '')} |")
 
 
+def atari_returns(cli, out):
+    env_id, seed = "BreakoutNoFrameskip-v4", 1
+    flags = ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(cli.atari_returns_steps),
+             "--learning-starts", "20000", "--exploration-fraction", "0.2", "--buffer-size", "100000"]
+
+    def one(program):
+        cwd = os.path.join(WORK, "atari_returns", program)
+        done = os.path.join(cwd, f"{env_id}__{seed}__{cli.atari_returns_steps}.done")
+        if not os.path.exists(done):
+            seconds, run_dir = timed_run(program, "dqn_atari", flags, cwd, 1, f"{env_id}__dqn_atari__{seed}__")
+            with open(done, "w") as f:
+                f.write(f"{run_dir}\n{seconds:.1f}\n")
+        run_dir, seconds = open(done).read().split()
+        episodes = [e.value for e in scalars(run_dir, "charts/episodic_return")]
+        return program, episodes, float(seconds)
+
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(one, ["ours", "cleanrl"]))
+    out(f"\n{env_id}, seed {seed}, both programs' dqn_atari.py with {' '.join(flags[4:])}, fp32, OMP_NUM_THREADS=1, "
+        "both at once")
+    out("| program | mean of the last 100 episodes (whole games) | best 100-episode mean | episodes | wall time |")
+    out("|---|---|---|---|---|")
+    for program, episodes, seconds in results:
+        means = np.convolve(episodes, np.ones(100) / 100, mode="valid") if len(episodes) >= 100 else [np.nan]
+        out(f"| {'this project' if program == 'ours' else 'CleanRL 1.2.0'} | {np.mean(episodes[-100:]):.2f} | "
+            f"{np.max(means):.2f} | {len(episodes)} | {seconds / 60:.0f} min |")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--what", choices=["speed", "returns"], required=True)
+    parser.add_argument("--what", choices=["speed", "returns", "atari-returns"], required=True)
     parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--cartpole-steps", type=int, default=500000)
     parser.add_argument("--atari-steps", type=int, default=7000)
+    parser.add_argument("--atari-returns-steps", type=int, default=250000)
     parser.add_argument("--workers", type=int, default=2, help="returns: runs at a time")
     parser.add_argument("--out", default=None, help="default: benchmark/results/compare_{what}.txt")
     cli = parser.parse_args()
     cleanrl_python()
-    path = cli.out or os.path.join(HERE, "results", f"compare_{cli.what}.txt")
+    path = cli.out or os.path.join(HERE, "results", f"compare_{cli.what.replace('-', '_')}.txt")
     with open(path, "w") as f:
         def out(line):
             print(line, flush=True)
@@ -166,7 +198,7 @@ def main():
 
         out(f"# python benchmark/compare.py {' '.join(sys.argv[1:])}, {time.strftime('%Y-%m-%d')}")
         out(f"machine: {machine()}")
-        {"speed": speed, "returns": returns}[cli.what](cli, out)
+        {"speed": speed, "returns": returns, "atari-returns": atari_returns}[cli.what](cli, out)
 
 
 if __name__ == "__main__":
