@@ -90,8 +90,8 @@ class QNetwork(nn.Module):
 
     def forward(self, x):
         # uint8 frames in, scaled here so the replay memory keeps them as bytes; channels-last is the layout
-        # oneDNN's and cuDNN's fastest convolutions use (the network is made channels-last too)
-        return self.layers((x / 255.0).contiguous(memory_format=torch.channels_last))
+        # oneDNN's and cuDNN's fastest convolutions use (the network is made channels-last too): reordered as bytes
+        return self.layers(x.contiguous(memory_format=torch.channels_last) / 255.0)
 
     def greedy_actions(self, obs: np.ndarray) -> np.ndarray:
         """argmax_a Q(obs, a) for the acting step, as numpy actions for the environments."""
