@@ -1,26 +1,27 @@
-"""This project side by side with CleanRL 1.2.0, on this machine, in one invocation.
+"""This project side by side with CleanRL 1.2.0 (and SB3's DQN), on this machine, in one invocation.
 
-    python benchmark/compare.py --what speed       # CartPole-v1 500k steps and Breakout 7k steps, 3 pairs each
-    python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000
+    python benchmark/compare.py --what speed       # CartPole-v1 500k steps and Breakout 7k steps, 3 rounds each
+    python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000 --envs cartpole --no-sb3
     python benchmark/compare.py --what returns     # CartPole-v1, Acrobot-v1, MountainCar-v0, seeds 1-3, 500k steps
-    python benchmark/compare.py --what atari-returns   # Breakout, seed 1, README's 250k-step schedule (~80 min)
+    python benchmark/compare.py --what atari-returns   # Breakout, seed 1, README's 250k-step schedule (~75 min)
 
-The reference is installed by this script from the package registry, the first time, into the git-ignored
+The references are installed by this script from the package registry, the first time, into the git-ignored
 benchmark/.venvs/cleanrl-1.2.0: CleanRL 1.2.0 (`--no-deps --ignore-requires-python`: it declares Python < 3.11)
 with what its dqn.py and dqn_atari.py import, at versions that work together (gymnasium 0.29.1, the API those
-scripts were written for; ale-py 0.10.2; stable-baselines3 2.3.2 for their replay memory and Atari wrappers;
-numpy 1.26.4) and the same torch as ours, so that both run the same kernels.
+scripts were written for; ale-py 0.10.2; stable-baselines3 2.3.2 for their replay memory and Atari wrappers,
+and for its own DQN; numpy 1.26.4) and the same torch as ours, so that all run the same kernels.
 
-speed: pairs of runs, ours then CleanRL's, one after the other (never two at once), with the same flags and
-thread settings: CartPole-v1 with both scripts' defaults and OMP_NUM_THREADS=1 (one thread is our default),
-Breakout with learning from step 1,000 (so 6,000 of 7,000 steps learn), a 100k memory and torch's default
-threads. Each pair's wall time (the whole process, start-up included) and learning-phase SPS (from the
-wall-clock times of the runs' own charts/SPS points), and the median ratio over the pairs.
+speed: rounds of runs, ours, CleanRL's, then SB3's (CartPole only), one after the other (never two at once), with
+the same hyperparameters and thread settings: CartPole-v1 with dqn.py's defaults (CleanRL's are the same; SB3
+is given them, its loss staying Huber with gradients clipped at norm 10) and OMP_NUM_THREADS=1 (one thread is
+our default), Breakout with learning from step 1,000 (so 6,000 of 7,000 steps learn), a 100k memory and
+torch's default threads. Each run's wall time (the whole process, start-up included) and learning-phase SPS
+(from the wall-clock times of the runs' own TensorBoard points), and the median ratios over the rounds.
 returns: both programs on the classic-control grid with their defaults, two runs at a time, then each run's
 final return (the mean of its last 20 episodes), mean ± std over seeds, beside CleanRL's published figure.
 atari-returns: both programs' dqn_atari.py on Breakout, seed 1, with the same flags (README's 250k-step schedule,
 fp32 since CleanRL has no bf16), both at once with one thread each; the mean of the last 100 episodes.
-Outputs go to benchmark/results/compare_{speed,returns}.txt; run on an otherwise idle machine.
+Outputs go to benchmark/results/compare_{speed,returns,atari_returns}.txt; run on an otherwise idle machine.
 """
 import argparse
 import glob
@@ -42,6 +43,7 @@ VENV = os.path.join(HERE, ".venvs", "cleanrl-1.2.0")
 PACKAGES = ["torch==2.13.0", "gymnasium==0.29.1", "numpy==1.26.4", "stable-baselines3==2.3.2", "ale-py==0.10.2",
             "opencv-python==4.10.0.84", "tensorboard==2.22.0", "setuptools"]  # setuptools: 1.2.0 imports distutils
 WORK = os.path.join(HERE, "results", "work", "compare")
+NAMES = {"ours": "this project", "cleanrl": "CleanRL 1.2.0", "sb3": "SB3 2.3.2 DQN"}
 
 
 def cleanrl_python() -> str:
@@ -56,10 +58,21 @@ def cleanrl_python() -> str:
     return python
 
 
+# Stable-Baselines3's DQN with dqn.py's defaults (SB3's own loss is Huber, with gradients clipped at norm 10):
+# a second reference for CartPole-v1's speed; argv: the total steps
+SB3_DQN = """import sys; from stable_baselines3 import DQN
+DQN("MlpPolicy", "CartPole-v1", learning_rate=2.5e-4, buffer_size=10000, learning_starts=10000, batch_size=128, tau=1.0,
+    gamma=0.99, train_freq=10, gradient_steps=1, target_update_interval=500, exploration_fraction=0.5,
+    exploration_final_eps=0.05, policy_kwargs=dict(net_arch=[120, 84]), seed=1, device="cpu",
+    tensorboard_log="runs").learn(int(sys.argv[1]))"""
+
+
 def command(program: str, script: str, flags: list[str]) -> list[str]:
-    """The same run in either program (CleanRL's scripts take booleans as `--cuda False`)."""
+    """The same run in each program (CleanRL's scripts take booleans as `--cuda False`)."""
     if program == "ours":
         return [sys.executable, os.path.join(ROOT, f"{script}.py"), "--no-cuda", *flags]
+    if program == "sb3":  # only CartPole-v1 with dqn.py's defaults
+        return [cleanrl_python(), "-c", SB3_DQN, flags[flags.index("--total-timesteps") + 1]]
     # ale-py 0.10 registers its games when imported, which gymnasium 0.29 does not do: import it, then run the script
     launch = f"import runpy{', ale_py' if script == 'dqn_atari' else ''}; runpy.run_module('cleanrl.{script}', " \
              "run_name='__main__', alter_sys=True)"
@@ -91,10 +104,11 @@ def scalars(run_dir: str, tag: str) -> list:
     return acc.Scalars(tag) if tag in acc.Tags()["scalars"] else []
 
 
-def learning_sps(run_dir: str, learning_starts: int) -> float:
-    """Steps per second between the first and last charts/SPS points past learning_starts + 1000 (both programs
-    log one every 100 steps while learning; the first thousand are left to warm up)."""
-    points = [(e.step, e.wall_time) for e in scalars(run_dir, "charts/SPS") if e.step > learning_starts + 1000]
+def learning_sps(run_dir: str, learning_starts: int, tag: str = "charts/SPS") -> float:
+    """Steps per second between the first and last `tag` points past learning_starts + 1000 (ours and CleanRL
+    log charts/SPS every 100 steps while learning, SB3 rollout/ep_rew_mean every 4 episodes; the first thousand
+    steps are left to warm up)."""
+    points = [(e.step, e.wall_time) for e in scalars(run_dir, tag) if e.step > learning_starts + 1000]
     return (points[-1][0] - points[0][0]) / (points[-1][1] - points[0][1])
 
 
@@ -104,21 +118,28 @@ def speed(cli, out):
               ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", str(cli.atari_steps), "--learning-starts",
                "1000", "--buffer-size", "100000"], None, 1000)]
     for env_id, script, flags, threads, learning_starts in cases:
+        if env_id.split("-")[0].lower().removesuffix("noframeskip") not in cli.envs:
+            continue
+        programs = ["ours", "cleanrl"] + (["sb3"] if script == "dqn" and cli.sb3 else [])
         out(f"\n{script}.py on {env_id}: {' '.join(flags)}; OMP_NUM_THREADS={threads or 'unset (torch default)'}")
-        out("pair | ours: wall s, learning SPS | CleanRL: wall s, learning SPS | ratio of wall times, of SPS")
-        ratios, sps_ratios = [], []
+        out("round | " + " | ".join(f"{NAMES[p]}: wall s, learning SPS" for p in programs) + " | ours faster than "
+            + ", ".join(NAMES[p] for p in programs[1:]) + ": ratio of wall times, of SPS")
+        ratios = {p: ([], []) for p in programs[1:]}
         for pair in range(1, cli.pairs + 1):
             results = {}
-            for program in ("ours", "cleanrl"):  # ours, theirs, ours, theirs, ...
+            for program in programs:  # ours, theirs, ours, theirs, ...
                 seconds, run_dir = timed_run(program, script, flags, os.path.join(WORK, "speed", program), threads)
-                results[program] = seconds, learning_sps(run_dir, learning_starts)
-            (ours, ours_sps), (theirs, theirs_sps) = results["ours"], results["cleanrl"]
-            ratios.append(theirs / ours)
-            sps_ratios.append(ours_sps / theirs_sps)
-            out(f"{pair} | {ours:.1f}, {ours_sps:,.0f} | {theirs:.1f}, {theirs_sps:,.0f} | "
-                f"{ratios[-1]:.2f}×, {sps_ratios[-1]:.2f}×")
-        out(f"median over {cli.pairs} pairs: ours is {statistics.median(ratios):.2f}× faster in wall time, "
-            f"{statistics.median(sps_ratios):.2f}× in learning-phase SPS")
+                tag = "rollout/ep_rew_mean" if program == "sb3" else "charts/SPS"
+                results[program] = seconds, learning_sps(run_dir, learning_starts, tag)
+            (ours, ours_sps) = results["ours"]
+            for p in programs[1:]:
+                ratios[p][0].append(results[p][0] / ours)
+                ratios[p][1].append(ours_sps / results[p][1])
+            out(f"{pair} | " + " | ".join(f"{results[p][0]:.1f}, {results[p][1]:,.0f}" for p in programs) + " | "
+                + "; ".join(f"{ratios[p][0][-1]:.2f}×, {ratios[p][1][-1]:.2f}×" for p in programs[1:]))
+        for p in programs[1:]:
+            out(f"median over {cli.pairs} rounds: ours is {statistics.median(ratios[p][0]):.2f}× faster than {NAMES[p]} "
+                f"in wall time, {statistics.median(ratios[p][1]):.2f}× in learning-phase SPS")
 
 
 def returns(cli, out):
@@ -184,6 +205,8 @@ def main():
     parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--cartpole-steps", type=int, default=500000)
     parser.add_argument("--atari-steps", type=int, default=7000)
+    parser.add_argument("--envs", nargs="+", default=["cartpole", "breakout"], help="speed: which of the two")
+    parser.add_argument("--no-sb3", dest="sb3", action="store_false", help="speed: leave SB3 out of CartPole-v1")
     parser.add_argument("--atari-returns-steps", type=int, default=250000)
     parser.add_argument("--workers", type=int, default=2, help="returns: runs at a time")
     parser.add_argument("--out", default=None, help="default: benchmark/results/compare_{what}.txt")
