@@ -581,7 +581,7 @@ def log_step(writer, args: Args, global_step: int, start: tuple, recent_returns,
         if global_step >= total or per * global_step // total == per * (global_step - 100) // total:
             return  # the 100% line is the final one
     mean = f"{np.mean(recent_returns):9.2f}" if recent_returns else "        -"
-    eta = time.strftime("%H:%M:%S", time.gmtime((total - global_step) / max(sps, 1e-9)))
+    eta = f"{(left := round((total - global_step) / max(sps, 1e-9))) // 3600:02d}:{left // 60 % 60:02d}:{left % 60:02d}"
     line = (f"step {global_step:>{len(f'{total:,}')},}/{total:,} {100 * global_step / total:5.1f}% | {sps:6,.0f} SPS"
             f" | mean return (last 20) {mean} | ETA {eta}")
     print("\r" + line if tty else line, end="\n" if final or not tty else "", flush=True)

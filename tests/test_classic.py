@@ -77,6 +77,17 @@ def test_linear_schedule(script):
     assert [schedule(1.0, 0.05, 100, t) for t in (0, 50, 100, 200)] == pytest.approx([1.0, 0.525, 0.05, 0.05])
 
 
+@pytest.mark.parametrize("script_name", [*SCRIPTS, "dqn_atari.py"])
+def test_progress_line_eta_counts_hours_past_a_day(script_name, capsys):
+    mod = module(script_name)
+    args = mod.Args(total_timesteps=10_000_000)
+    start = (mod.time.time() - 100.0, 0)  # 1,000 steps in 100 s: 10 SPS, 9,999,000 steps left = 277 h 45 min
+    mod.log_step(None, args, 1000, start, [])
+    eta = capsys.readouterr().out.split("ETA ")[1].strip()
+    hours, minutes, seconds = map(int, eta.split(":"))
+    assert hours == 277 and minutes == 45 and 0 <= 60 * minutes + seconds - 45 * 60 <= 5  # a few ms of clock
+
+
 @pytest.mark.parametrize("num_envs", [1, 3, 4, 16])
 def test_frequencies_count_environment_steps(script, num_envs):
     crossings = module(script).crossings
