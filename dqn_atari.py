@@ -42,7 +42,7 @@ class Args:
     torch_deterministic: bool = True  # if toggled, sets `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when available
     torch_threads: int = 0  # CPU threads for torch (0: torch's default, one per core, fastest for this network)
-    bf16: bool = False  # if toggled, gradient steps compute in bfloat16 autocast (fp32 weights, Adam): see README's Speed
+    bf16: bool = False  # if toggled, gradient steps run in bf16 autocast: pays on AMD EPYC, barely on Intel AMX (README's Speed)
     capture_video: bool = False  # if toggled, records videos of the first environment's episodes to `videos/{run}/`
     save_model: bool = False  # if toggled, saves the model to `runs/{run}/{exp_name}.pt` and then evaluates it
     eval_episodes: int = 10  # the number of episodes of an evaluation (of the saved model, or periodic)
