@@ -22,18 +22,11 @@ import time
 
 import numpy as np
 import torch
-from compare import WORK, cleanrl_python, scalars, timed_run  # benchmark/compare.py: the same runs it times
-from machine import machine
+from compare import WORK, cleanrl_python, learning_sps, output, timed_run  # benchmark/compare.py: the runs it times
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))  # the scripts, for part 2
 ARITHMETIC = {"aten::addmm", "aten::mm", "aten::mkldnn_convolution", "aten::convolution_backward"}
-
-
-def window_us_per_step(run_dir: str, after: int) -> float:
-    """µs per environment step between the first and the last episode that ended past step `after`."""
-    points = [(e.step, e.wall_time) for e in scalars(run_dir, "charts/episodic_return") if e.step > after]
-    return (points[-1][1] - points[0][1]) / (points[-1][0] - points[0][0]) * 1e6
 
 
 def whole_runs(cli, out):
@@ -41,35 +34,35 @@ def whole_runs(cli, out):
              ("BreakoutNoFrameskip-v4", "dqn_atari", ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", "7000",
               "--buffer-size", "100000"], 7000, None, 1000, 4)]
     for env_id, script, flags, total, threads, learning_starts, train_frequency in cases:
-        programs = [("ours", []), ("cleanrl", [])] + ([("ours", ["--bf16"])] if script == "dqn_atari" else [])
-        times = {}  # (program, extra flags, learning) -> µs a step, one per round
+        programs = [("this project", "ours", []), ("CleanRL 1.2.0", "cleanrl", [])]
+        programs += [("this project --bf16", "ours", ["--bf16"])] if script == "dqn_atari" else []
+        times = {}  # (name, learning) -> µs per environment step past learning_starts + 1000, one per round
         for _ in range(cli.rounds):
-            for program, extra in programs:
+            for name, program, extra in programs:
                 for learning in (True, False) if not extra else (True,):
                     starts = learning_starts if learning else total
                     _, run_dir = timed_run(program, script, [*flags, *extra, "--learning-starts", str(starts)],
                                            os.path.join(WORK, "bounds", program), threads)
-                    times.setdefault((program, " ".join(extra), learning), []).append(
-                        window_us_per_step(run_dir, learning_starts + 1000))
+                    # from the episode points: CleanRL logs charts/SPS only while it learns
+                    sps = learning_sps(run_dir, learning_starts, "charts/episodic_return")
+                    times.setdefault((name, learning), []).append(1e6 / sps)
         out(f"\n{script}.py on {env_id}: {' '.join(flags)}, learning from {learning_starts:,} (or never), one "
             f"gradient step every {train_frequency} steps; OMP_NUM_THREADS={threads or 'unset (torch default)'}; "
             f"median of {cli.rounds} rounds, µs per environment step past step {learning_starts + 1000:,}")
         out("program | without learning | with learning | learning adds, per gradient step | rounds (with)")
-        for program, extra in programs:
-            with_ = statistics.median(times[(program, " ".join(extra), True)])
-            name = {"ours": "this project", "cleanrl": "CleanRL 1.2.0"}[program] + (f" {' '.join(extra)}" if extra else "")
+        median = {key: statistics.median(values) for key, values in times.items()}
+        for name, _, extra in programs:
+            rounds = ", ".join(f"{t:,.1f}" for t in times[(name, True)])
             if extra:
-                out(f"{name} | | {with_:,.1f} | | {', '.join(f'{t:,.1f}' for t in times[(program, ' '.join(extra), True)])}")
-                continue
-            without = statistics.median(times[(program, "", False)])
-            out(f"{name} | {without:,.1f} | {with_:,.1f} | {(with_ - without) * train_frequency:,.1f} | "
-                f"{', '.join(f'{t:,.1f}' for t in times[(program, '', True)])}")
-        ours, theirs = (statistics.median(times[(p, "", True)]) for p in ("ours", "cleanrl"))
-        ours_acting = statistics.median(times[("ours", "", False)])
+                out(f"{name} | | {median[(name, True)]:,.1f} | | {rounds}")
+            else:
+                without, with_ = median[(name, False)], median[(name, True)]
+                out(f"{name} | {without:,.1f} | {with_:,.1f} | {(with_ - without) * train_frequency:,.1f} | {rounds}")
+        ours, ours_acting = median[("this project", True)], median[("this project", False)]
+        theirs = median[("CleanRL 1.2.0", True)]
         out(f"ratio with learning: {theirs / ours:.2f}×. For 2×, ours would need {theirs / 2:,.1f} µs a step; "
             f"for 2.5×, {theirs / 2.5:,.1f}; ours spends {ours_acting:,.1f} without learning and "
             f"{ours - ours_acting:,.1f} on learning")
-
 
 def gradient_step(out):
     import dqn
@@ -126,17 +119,9 @@ def main():
     parser.add_argument("--out", default=os.path.join(HERE, "results", "bounds.txt"))
     cli = parser.parse_args()
     cleanrl_python()
-    with open(cli.out, "w") as f:
-        def out(line):
-            print(line, flush=True)
-            f.write(line + "\n")
-            f.flush()
-
-        out(f"# python benchmark/bounds.py {' '.join(sys.argv[1:])}, {time.strftime('%Y-%m-%d')}")
-        out(f"machine: {machine()}")
+    with output(cli.out) as out:
         gradient_step(out)
         whole_runs(cli, out)
-
 
 if __name__ == "__main__":
     main()

@@ -24,6 +24,7 @@ fp32 since CleanRL has no bf16), both at once with one thread each; the mean of 
 Outputs go to benchmark/results/compare_{speed,returns,atari_returns}.txt; run on an otherwise idle machine.
 """
 import argparse
+import contextlib
 import glob
 import os
 import statistics
@@ -199,6 +200,21 @@ def atari_returns(cli, out):
             f"{np.max(means):.2f} | {len(episodes)} | {seconds / 60:.0f} min |")
 
 
+@contextlib.contextmanager
+def output(path: str):
+    """A function that prints a line and appends it to `path`, after the command line and the machine."""
+    with open(path, "w") as f:
+        def out(line):
+            print(line, flush=True)
+            f.write(line + "\n")
+            f.flush()
+
+        out(f"# python benchmark/{os.path.basename(sys.argv[0])}{''.join(' ' + a for a in sys.argv[1:])}, "
+            f"{time.strftime('%Y-%m-%d')}")
+        out(f"machine: {machine()}")
+        yield out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--what", choices=["speed", "returns", "atari-returns"], required=True)
@@ -212,15 +228,7 @@ def main():
     parser.add_argument("--out", default=None, help="default: benchmark/results/compare_{what}.txt")
     cli = parser.parse_args()
     cleanrl_python()
-    path = cli.out or os.path.join(HERE, "results", f"compare_{cli.what.replace('-', '_')}.txt")
-    with open(path, "w") as f:
-        def out(line):
-            print(line, flush=True)
-            f.write(line + "\n")
-            f.flush()
-
-        out(f"# python benchmark/compare.py {' '.join(sys.argv[1:])}, {time.strftime('%Y-%m-%d')}")
-        out(f"machine: {machine()}")
+    with output(cli.out or os.path.join(HERE, "results", f"compare_{cli.what.replace('-', '_')}.txt")) as out:
         {"speed": speed, "returns": returns, "atari-returns": atari_returns}[cli.what](cli, out)
 
 
