@@ -1,21 +1,21 @@
-# DQN for vector observations (CartPole-v1, Acrobot-v1, MountainCar-v0, ...), one file.
-# Mnih et al. 2015: experience replay, a TD target from a separate target network, ε-greedy.
-# The target network is a hard copy of the online network every `target_network_frequency` steps.
-# Run `python dqn.py --help` for the flags; README.md explains the algorithm and the logs.
+# DQN for vector observations (CartPole-v1, Acrobot-v1, MountainCar-v0, ...) in one file.
+# Mnih et al. 2015: experience replay, a TD target from a target network, ε-greedy acting.
+# The target network is a copy of the online one, made every `target_network_frequency` steps.
+#
+# Part 1, to the end of `main`, is DQN: the flags, the network, the replay memory, the
+# algorithm's steps, and `main` with the training loop. Part 2 is run support (checks,
+# loading, checkpoints, interrupts, logging, video), the same in all three scripts: DQN
+# can be read and changed without it. README.md explains the algorithm and the logs.
 import errno
 import itertools
 import os
 import random
-import shutil
 import signal
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
-
-if __name__ == "__main__":  # Ctrl-C in the seconds the imports below take: end quietly, not with a traceback
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 import cv2
 import gymnasium as gym
@@ -25,93 +25,78 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-from torch.utils.tensorboard.summary import hparams
 
 SCRIPT = os.path.basename(__file__)
-NETWORK = "mlp"  # saved with each model, so a model of another script's network is refused
+NETWORK = "mlp"  # saved with each model: a model of another network is refused
 
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT[: -len(".py")]  # the name of this experiment (part of the run directory's name)
-    seed: int = 1  # seed of the experiment (python, numpy, torch and the environments)
-    torch_deterministic: bool = True  # if toggled, sets `torch.backends.cudnn.deterministic=True`
-    cuda: bool = True  # if toggled, cuda is used when available
-    torch_threads: int = 1  # CPU threads for torch: one is fastest at this network size (0: torch's default)
-    capture_video: bool = False  # if toggled, records videos of the first environment's episodes to `videos/{run}/`
-    save_model: bool = False  # if toggled, saves the model to `runs/{run}/{exp_name}.pt` and then evaluates it
-    eval_episodes: int = 10  # the number of episodes of an evaluation (of the saved model, or periodic)
-    eval_frequency: int = 0  # the environment steps between evaluations during training (0: none)
+    exp_name: str = SCRIPT[: -len(".py")]  # this experiment's name, part of the run's
+    seed: int = 1  # the seed of python, numpy, torch and the environments
+    torch_deterministic: bool = True  # if toggled, cudnn picks deterministic algorithms
+    cuda: bool = True  # if toggled, runs on the GPU when there is one
+    torch_threads: int = 1  # torch's CPU threads, 1 is fastest here (0: torch's choice)
+    capture_video: bool = False  # if toggled, records episodes to `videos/{run}/`
+    save_model: bool = False  # if toggled, saves `runs/{run}/{exp_name}.pt` at the end
+    eval_episodes: int = 10  # the episodes of an evaluation
+    eval_frequency: int = 0  # the steps between evaluations in training (0: none)
     eval_epsilon: float | None = None  # the epsilon of evaluations (None: end_e)
-    eval_only: bool = False  # if toggled, trains nothing: evaluates the model at `--model-path`
-    model_path: str = ""  # a model saved by `--save-model` (or a checkpoint), for `--eval-only`
-    checkpoint_frequency: int = 50000  # steps between checkpoints to `runs/{run}/checkpoint.pt`, and at the end (0: none)
-    checkpoint_buffer: bool = True  # if toggled, checkpoints hold the replay memory too (a resume keeps it)
-    skip_failed_checkpoints: bool = False  # if toggled, a checkpoint that cannot be written (a full disk) is skipped
-    resume: str = ""  # a checkpoint, or its run directory, to continue (same run directory, schedule and logs)
+    eval_only: bool = False  # if toggled, only evaluates the model at `--model-path`
+    model_path: str = ""  # a model that `--save-model` saved, or a checkpoint
+    checkpoint_frequency: int = 50000  # the steps between checkpoints (0: none)
+    checkpoint_buffer: bool = True  # if toggled, checkpoints hold the replay memory
+    resume: str = ""  # a checkpoint, or its run directory, to go on with
 
     # Algorithm specific arguments
-    env_id: str = "CartPole-v1"  # the id of the environment
-    total_timesteps: int = 500000  # total environment steps of the experiment (summed over all environments)
-    learning_rate: float = 2.5e-4  # the learning rate of the optimizer (Adam)
-    num_envs: int = 1  # the number of parallel environments
-    buffer_size: int = 10000  # the replay memory size, in transitions
-    gamma: float = 0.99  # the discount factor gamma
-    tau: float = 1.0  # the target network update rate: θ⁻ ← τθ + (1−τ)θ⁻ (1 is a hard copy)
-    target_network_frequency: int = 500  # the environment steps between target network updates
-    batch_size: int = 128  # the minibatch size of each gradient step, sampled uniformly from the replay memory
-    start_e: float = 1.0  # the starting epsilon for exploration
-    end_e: float = 0.05  # the final epsilon for exploration
-    exploration_fraction: float = 0.5  # the fraction of `total_timesteps` over which epsilon falls to end_e
-    double_dqn: bool = False  # if toggled, Double DQN: the online network picks the next action, θ⁻ values it
-    learning_starts: int = 10000  # the environment step at which learning starts
-    train_frequency: int = 10  # the environment steps between gradient steps
-    hidden_sizes: tuple[int, ...] = (120, 84)  # the sizes of the Q-network's hidden layers
+    env_id: str = "CartPole-v1"  # the environment's id
+    total_timesteps: int = 500000  # the environment steps of the run, all envs together
+    learning_rate: float = 2.5e-4  # Adam's learning rate
+    num_envs: int = 1  # the environments stepped together
+    buffer_size: int = 10000  # the transitions the replay memory holds
+    gamma: float = 0.99  # the discount factor
+    tau: float = 1.0  # the target network's update rate (1: a copy)
+    target_network_frequency: int = 500  # the steps between target network updates
+    batch_size: int = 128  # the transitions in a minibatch
+    start_e: float = 1.0  # epsilon at the start
+    end_e: float = 0.05  # epsilon at the end of its schedule
+    exploration_fraction: float = 0.5  # the fraction of the run over which epsilon falls
+    double_dqn: bool = False  # if toggled, Double DQN: θ picks the next action, θ⁻ values it
+    learning_starts: int = 10000  # the step at which learning starts
+    train_frequency: int = 10  # the steps between gradient steps
+    hidden_sizes: tuple[int, ...] = (120, 84)  # the widths of the hidden layers
 
 
 # ---------------------------------------------------------------- the network
 class QNetwork(nn.Module):
     def __init__(self, obs_dim: int, n_actions: int, hidden_sizes: tuple[int, ...]):
         super().__init__()
-        widths = (obs_dim, *hidden_sizes, n_actions)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
-        self.numpy_views, self.numpy_views_of = [], None  # see greedy_actions
+        layers = []
+        in_size = obs_dim
+        for size in hidden_sizes:
+            layers.append(nn.Linear(in_size, size))
+            layers.append(nn.ReLU())
+            in_size = size
+        layers.append(nn.Linear(in_size, n_actions))
+        self.layers = nn.Sequential(*layers)
 
     def forward(self, x):
-        # F.linear on the weights, not layer(x): at these sizes nn.Module's call costs more than the arithmetic
-        *hidden, output = self.layers
-        for layer in hidden:
-            x = F.relu(F.linear(x, layer.weight, layer.bias))
-        return F.linear(x, output.weight, output.bias)
-
-    def greedy_actions(self, obs: np.ndarray) -> np.ndarray:
-        """argmax_a Q(obs, a) for the acting step, as numpy actions for the environments."""
-        first = self.layers[0].weight
-        if not first.is_cpu:
-            with torch.no_grad():
-                return self(torch.as_tensor(obs, device=first.device)).argmax(dim=1).cpu().numpy()
-        # numpy over views of the weights: for a few observations torch's per-op dispatch costs more than the
-        # arithmetic. The views share the parameters' memory, so they see every optimizer step; they are made
-        # again only when the parameters are replaced (.to(), load_state_dict(assign=True)).
-        if self.numpy_views_of != first.data_ptr():
-            self.numpy_views = [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in self.layers]
-            self.numpy_views_of = first.data_ptr()
-        *hidden, (weight, bias) = self.numpy_views
-        x = obs
-        for hidden_weight, hidden_bias in hidden:
-            x = np.maximum(x @ hidden_weight.T + hidden_bias, 0)
-        return (x @ weight.T + bias).argmax(axis=1)
+        return self.layers(x)
 
 
 # ---------------------------------------------------------------- the replay memory
 class ReplayBuffer:
-    """A ring of the last `capacity` transitions in preallocated arrays; the oldest is overwritten first."""
+    """A ring of the last `capacity` transitions; the oldest is overwritten first."""
 
     ARRAYS = ("obs", "next_obs", "actions", "rewards", "dones")
 
     def __init__(self, capacity: int, obs_shape: tuple, device: torch.device):
-        self.capacity, self.pos, self.count, self.device = capacity, 0, 0, device
-        self.obs = np.zeros((capacity, *obs_shape), dtype=np.float32)  # float32 whatever the env gives: the network's
+        self.capacity = capacity
+        self.device = device
+        self.pos = 0  # where the next transition goes
+        self.count = 0  # how many are stored
+        # float32 whatever the env gives, as the network takes it
+        self.obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
         self.next_obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
         self.actions = np.zeros(capacity, dtype=np.int64)
         self.rewards = np.zeros(capacity, dtype=np.float32)
@@ -119,124 +104,200 @@ class ReplayBuffer:
 
     @staticmethod
     def bytes_per_entry(obs_shape: tuple) -> int:
-        return 2 * 4 * int(np.prod(obs_shape)) + 8 + 4 + 4  # obs and next_obs, action, reward, done
+        # obs and next_obs, action, reward, done
+        return 2 * 4 * int(np.prod(obs_shape)) + 8 + 4 + 4
 
     def add(self, obs, actions, rewards, next_obs, dones, autoreset):
-        """One vector step; `autoreset[i]`: env i returned a reset observation, not a transition, so it is left out."""
-        if autoreset.any():  # boolean indexing copies: only on the steps that need it
-            obs, actions, rewards, next_obs, dones = (x[~autoreset] for x in (obs, actions, rewards, next_obs, dones))
-        n = len(obs)
-        idx = slice(self.pos, self.pos + n) if self.pos + n <= self.capacity else (self.pos + np.arange(n)) % self.capacity
-        self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.dones[idx] = (
-            obs, actions, rewards, next_obs, dones)
+        """One vector step; env i's is left out where autoreset[i] (see main)."""
+        real = ~autoreset
+        n = int(real.sum())
+        indices = (self.pos + np.arange(n)) % self.capacity
+        self.obs[indices] = obs[real]
+        self.actions[indices] = actions[real]
+        self.rewards[indices] = rewards[real]
+        self.next_obs[indices] = next_obs[real]
+        self.dones[indices] = dones[real]
         self.pos = (self.pos + n) % self.capacity
         self.count = min(self.count + n, self.capacity)
 
     def sample(self, batch_size: int, rng: np.random.Generator):
-        idx = rng.integers(0, self.count, size=batch_size)
-        arrays = (self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.dones[idx])
-        return [torch.from_numpy(a).to(self.device, non_blocking=True) for a in arrays]
+        indices = rng.integers(0, self.count, size=batch_size)
+        obs = torch.from_numpy(self.obs[indices]).to(self.device)
+        actions = torch.from_numpy(self.actions[indices]).to(self.device)
+        rewards = torch.from_numpy(self.rewards[indices]).to(self.device)
+        next_obs = torch.from_numpy(self.next_obs[indices]).to(self.device)
+        dones = torch.from_numpy(self.dones[indices]).to(self.device)
+        return obs, actions, rewards, next_obs, dones
 
-    def state_dict(self) -> dict:  # tensors sharing the arrays' memory: torch.save writes them without a copy
-        return dict(pos=self.pos, count=self.count, **{k: torch.from_numpy(getattr(self, k)) for k in self.ARRAYS})
+    def state_dict(self) -> dict:
+        # tensors sharing the arrays' memory: torch.save writes them without a copy
+        state = {"pos": self.pos, "count": self.count}
+        for name in self.ARRAYS:
+            state[name] = torch.from_numpy(getattr(self, name))
+        return state
 
     def load_state_dict(self, state: dict):
-        self.pos, self.count = state["pos"], state["count"]
-        for k in self.ARRAYS:
-            np.copyto(getattr(self, k), state[k].numpy())
+        self.pos = state["pos"]
+        self.count = state["count"]
+        for name in self.ARRAYS:
+            np.copyto(getattr(self, name), state[name].numpy())
 
 
 # ---------------------------------------------------------------- the algorithm's steps
-def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
+def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
     return max(start_e + (end_e - start_e) * t / duration, end_e)
 
 
-def select_actions(q_network, obs, epsilon: float, n_actions: int, rng: np.random.Generator):
+def select_actions(q_network, obs, epsilon: float, n_actions: int, rng):
+    """ε-greedy: a random action with probability ε, else argmax_a Q(obs, a)."""
     explore = rng.random(len(obs)) < epsilon
-    if explore.all():  # while ε is high most steps need no forward pass
+    if explore.all():  # while ε is high, most steps need no forward pass
         return rng.integers(n_actions, size=len(obs))
-    actions = q_network.greedy_actions(obs)
+    device = next(q_network.parameters()).device
+    obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+    with torch.no_grad():
+        actions = q_network(obs).argmax(dim=1).cpu().numpy()
     if explore.any():
         actions[explore] = rng.integers(n_actions, size=explore.sum())
     return actions
 
 
-def td_update(q_network, target_network, optimizer, batch, gamma: float, double_dqn: bool):
+def td_update(q_network, target_network, optimizer, batch, gamma, double_dqn):
     obs, actions, rewards, next_obs, dones = batch
-    with torch.no_grad():  # semi-gradient: the target is a fixed regression label, no gradient flows into θ or θ⁻
-        next_q = target_network(next_obs)  # Double DQN: θ picks the next action, θ⁻ values it
-        next_action = (q_network(next_obs) if double_dqn else next_q).argmax(dim=1, keepdim=True)
-        td_target = rewards + gamma * next_q.gather(1, next_action).squeeze(1) * (1 - dones)
+    # The TD target is a fixed regression label: no gradient flows into it.
+    with torch.no_grad():
+        next_q_values = target_network(next_obs)
+        if double_dqn:
+            # Double DQN: θ picks the next action, θ⁻ values it.
+            next_actions = q_network(next_obs).argmax(dim=1, keepdim=True)
+            next_values = next_q_values.gather(1, next_actions).squeeze(1)
+        else:
+            next_values = next_q_values.max(dim=1).values
+        td_target = rewards + gamma * next_values * (1 - dones)
     q_values = q_network(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
     loss = F.mse_loss(q_values, td_target)
-    optimizer.zero_grad(set_to_none=True)
+    optimizer.zero_grad()
     loss.backward()
     optimizer.step()
-    return loss.detach(), q_values.detach()  # tensors: read (a host sync) only when logged
+    # tensors: reading them waits for the device, so only logging does
+    return loss.detach(), q_values.detach()
 
 
 @torch.no_grad()
 def update_target(target_network, q_network, tau: float):
-    """θ⁻ ← τθ + (1−τ)θ⁻ in one fused op over parameters and float buffers (τ = 1 copies exactly)."""
-    pairs = [*zip(target_network.parameters(), q_network.parameters()), *zip(target_network.buffers(), q_network.buffers())]
-    for target, source in pairs:
-        if not target.is_floating_point():  # counters (batch norm's) cannot be averaged: the online one's
-            target.copy_(source)
-    torch._foreach_lerp_(*zip(*[(t, s) for t, s in pairs if t.is_floating_point()]), tau)
+    """θ⁻ ← τθ + (1−τ)θ⁻; τ = 1 copies θ exactly."""
+    online = q_network.parameters()
+    for target_param, param in zip(target_network.parameters(), online):
+        target_param.lerp_(param, tau)
 
 
 def crossings(global_step: int, num_envs: int, period: int) -> int:
-    """How many multiples of `period` the last step of all envs passed: keeps every frequency in env steps."""
+    """The multiples of `period` the last vector step passed: periods
+    count environment steps, whatever the number of environments."""
     return global_step // period - (global_step - num_envs) // period
 
 
 def make_env(env_id: str, idx: int, capture_video: bool, run_name: str):
     def thunk():
-        video = capture_video and idx == 0
-        env = gym.make(env_id, **({"render_mode": "rgb_array"} if video else {}))
-        return gym.wrappers.RecordEpisodeStatistics(VideoRecorder(env, f"videos/{run_name}") if video else env)
+        if capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = VideoRecorder(env, f"videos/{run_name}")
+        else:
+            env = gym.make(env_id)
+        return gym.wrappers.RecordEpisodeStatistics(env)
 
     return thunk
 
 
 def make_envs(args: Args, run_name: str, num_envs: int):
-    envs = gym.vector.SyncVectorEnv([make_env(args.env_id, i, args.capture_video, run_name) for i in range(num_envs)])
-    mode = envs.metadata.get("autoreset_mode")  # the loop relies on NEXT_STEP: an ended sub-env resets on the next step
-    require(mode == gym.vector.AutoresetMode.NEXT_STEP, f"the vector env's autoreset mode is {mode}, expected NEXT_STEP.")
+    thunks = [make_env(args.env_id, i, args.capture_video, run_name) for i in range(num_envs)]
+    envs = gym.vector.SyncVectorEnv(thunks)
+    # the loop relies on NEXT_STEP autoreset (see main)
+    mode = envs.metadata.get("autoreset_mode")
+    require(mode == gym.vector.AutoresetMode.NEXT_STEP, f"the vector env's autoreset mode is {mode}.")
     return envs
 
 
+def check_env(args: Args):
+    """Makes the env once, to see that DQN with an MLP can run it; returns its spaces."""
+    env_id = args.env_id
+    try:
+        env = gym.make(env_id)
+    except gym.error.DependencyNotInstalled as e:
+        require(False, f"{env_id} needs a package that is not installed: {e}")
+    except gym.error.Error as e:
+        atari = env_id.startswith("ALE/") or "NoFrameskip" in env_id
+        require(not atari, f"{env_id} is an Atari game: use dqn_atari.py for it.")
+        ids = "`python -c 'import gymnasium; gymnasium.pprint_registry()'` lists them"
+        require(False, f"unknown environment id '{env_id}' ({e}); {ids}.")
+    env.close()
+    obs_space = env.observation_space
+    act_space = env.action_space
+    discrete = isinstance(act_space, gym.spaces.Discrete) and act_space.start == 0
+    actions = "DQN needs discrete actions (Discrete, starting at 0)"
+    require(discrete, f"{env_id} has the action space {act_space}; {actions}.")
+    vectors = isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
+    observations = "this MLP needs vectors: use dqn_atari.py for Atari images"
+    require(vectors, f"{env_id} has the observation space {obs_space}; {observations}.")
+    return obs_space, act_space
+
+
 @torch.no_grad()
-def evaluate(q_network, args: Args, run_name: str) -> tuple[list, dict]:
-    """Episodes on an env and a generator of their own (training's stay untouched): the returns, and the eval/ means.
-    Their gap is the overestimation: q_estimate = max_a Q(s, a), discounted_return = the G = Σ γ^k r that followed."""
-    envs, rng = make_envs(args, f"{run_name}-eval", 1), np.random.default_rng(args.seed + 100)
-    obs, epsilon = envs.reset(seed=args.seed + 100)[0], args.end_e if args.eval_epsilon is None else args.eval_epsilon
-    returns, lengths, estimates, discounted, episode = [], [], [], [], []  # episode: this episode's rewards
+def evaluate(q_network, args: Args, run_name: str):
+    """Plays `eval_episodes` episodes, on an env and a generator of its own.
+
+    Returns the returns and the means logged under eval/. Over the states
+    visited, q_estimate is the mean max_a Q(s, a), discounted_return the mean
+    return G = Σ γ^k r that followed: their gap is the overestimation.
+    """
+    envs = make_envs(args, f"{run_name}-eval", 1)
+    rng = np.random.default_rng(args.seed + 100)
+    epsilon = args.end_e if args.eval_epsilon is None else args.eval_epsilon
+    device = next(q_network.parameters()).device
+    obs, _ = envs.reset(seed=args.seed + 100)
+    returns = []
+    lengths = []
+    estimates = []
+    discounted = []
+    episode_estimates = []
+    episode_rewards = []
     while len(returns) < args.eval_episodes:
-        q = q_network(torch.as_tensor(obs, dtype=torch.float32, device=q_network.layers[0].weight.device))[0].cpu().numpy()
-        action = rng.integers(len(q), size=1) if rng.random() < epsilon else q.argmax(keepdims=True)
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        q_values = q_network(obs)[0].cpu().numpy()
+        if rng.random() < epsilon:
+            action = rng.integers(len(q_values), size=1)
+        else:
+            action = q_values.argmax(keepdims=True)
         obs, rewards, terminations, truncations, infos = envs.step(action)
-        estimates.append(float(q.max()))
-        episode.append(float(rewards[0]))
+        episode_estimates.append(float(q_values.max()))
+        episode_rewards.append(float(rewards[0]))
         if "episode" in infos:
-            returns, lengths = returns + infos["episode"]["r"].tolist(), lengths + infos["episode"]["l"].tolist()
+            returns += infos["episode"]["r"].tolist()
+            lengths += infos["episode"]["l"].tolist()
         if terminations[0] or truncations[0]:
-            discounted += list(itertools.accumulate(episode[::-1], lambda g, r: r + args.gamma * g))[::-1]
-            cut = truncations[0] * min(len(episode), round(1 / max(1 - args.gamma, 1e-9)))  # G cut short there
-            del estimates[len(estimates) - cut:], discounted[len(discounted) - cut:]
-            obs, episode = envs.step(action)[0], []  # NEXT_STEP autoreset: this step only resets
+            discount = lambda g, r: r + args.gamma * g
+            returns_to_go = list(itertools.accumulate(episode_rewards[::-1], discount))[::-1]
+            kept = len(episode_rewards)
+            if truncations[0]:  # the time limit cut G short in the last 1/(1−γ) states
+                kept = max(kept - round(1 / max(1 - args.gamma, 1e-9)), 0)
+            estimates += episode_estimates[:kept]
+            discounted += returns_to_go[:kept]
+            episode_estimates = []
+            episode_rewards = []
+            obs, _, _, _, _ = envs.step(action)  # NEXT_STEP: this step only resets
     envs.close()
-    print(("\r\033[K" if sys.stdout.isatty() else "") + f"eval on {args.env_id}: mean return {np.mean(returns):.2f} ± "
-          f"{np.std(returns):.2f} over {len(returns)} episodes: {[round(r, 2) for r in returns]}", flush=True)
-    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates, discounted_return=discounted)
-    return returns, {tag: float(np.mean(x)) if x else float("nan") for tag, x in tags.items()}
+    mean = f"{np.mean(returns):.2f} ± {np.std(returns):.2f}"
+    show(f"eval: mean return {mean} over {len(returns)} episodes: {[round(r, 2) for r in returns]}")
+    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates)
+    tags["discounted_return"] = discounted
+    means = {tag: float(np.mean(x)) if x else float("nan") for tag, x in tags.items()}
+    return returns, means
 
 
-# ---------------------------------------------------------------- main: set up, then the training loop
+# ---------------------------------------------------------------- main: set up, then the loop
 def main(args: Args):
-    obs_space, act_space, checkpoint, model = check_and_load(args)  # every input, before anything is made
-    run_name = checkpoint["run_name"] if checkpoint else new_run(args, create=model is None)
+    # every input is checked before anything is made
+    obs_space, act_space, checkpoint, model = check_and_load(args, check_env, ReplayBuffer.bytes_per_entry)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -247,41 +308,51 @@ def main(args: Args):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)  # exploration and minibatch sampling
 
-    q_network = QNetwork(obs_space.shape[0], act_space.n, args.hidden_sizes).to(device)
-    if model is not None:
+    obs_dim = obs_space.shape[0]
+    q_network = QNetwork(obs_dim, act_space.n, args.hidden_sizes).to(device)
+    if args.eval_only:
         q_network.load_state_dict(model["q_network"])
-        return dict(q_network=q_network, eval_returns=evaluate(q_network, args, run_name)[0])
+        returns, _ = evaluate(q_network, args, new_run(args, create=False))
+        return {"q_network": q_network, "eval_returns": returns}
+    run_name = reopen_run(checkpoint) if args.resume else new_run(args, create=True)
     envs = make_envs(args, run_name, args.num_envs)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=device.type in ("cpu", "cuda"))
-    target_network = QNetwork(obs_space.shape[0], act_space.n, args.hidden_sizes).to(device)
+    fused = device.type in ("cpu", "cuda")  # one kernel for all of Adam's tensors
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    target_network = QNetwork(obs_dim, act_space.n, args.hidden_sizes).to(device)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, obs_space.shape, device)
-    parts = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer)
-    global_step, exploration_steps, learning_starts = 0, args.exploration_fraction * args.total_timesteps, args.learning_starts
-    recent_returns, best = deque(maxlen=20), dict(value=-np.inf, step=0)  # the progress line's; the best evaluation
-    if checkpoint is not None:
-        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, recent_returns, best, args)
-    checkpoint = None  # let the memory-mapped file go
-    writer, start = open_log(args, run_name, global_step, device), (time.time(), global_step)
 
-    def save():
-        save_checkpoint(f"runs/{run_name}/checkpoint.pt", parts, args, run_name=run_name, global_step=global_step,
-                        exploration_steps=exploration_steps, recent_returns=list(recent_returns), best=best, rng=rng)
+    parts = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer)
+    global_step = 0
+    exploration_steps = args.exploration_fraction * args.total_timesteps
+    learning_starts = args.learning_starts
+    logger = Logger(args, run_name)  # TensorBoard, progress line, evaluations
+    if args.resume:
+        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, args)
+    checkpoint = None  # lets the memory-mapped file go
+    logger.open(global_step, device)
 
     with Interrupt() as interrupt:
-        obs, _ = envs.reset(seed=args.seed + global_step)  # a resume starts new episodes, seeded apart
-        autoreset = np.zeros(args.num_envs, dtype=bool)  # which sub-envs reset on this step instead of acting
-        loss = q_values = None
+        # a resumed run starts new episodes, seeded apart
+        obs, _ = envs.reset(seed=args.seed + global_step)
+        autoreset = np.zeros(args.num_envs, dtype=bool)  # which envs this step resets
+        loss = None
+        q_values = None
         for global_step in range(global_step + args.num_envs, args.total_timesteps + args.num_envs, args.num_envs):
             epsilon = linear_schedule(args.start_e, args.end_e, exploration_steps, global_step)
             actions = select_actions(q_network, obs, epsilon, act_space.n, rng)
             next_obs, rewards, terminations, truncations, infos = envs.step(actions)
-            # A sub-env that ended last step was reset by this one (final obs -> reset obs): not a transition.
-            # Truncated episodes keep done=False so their last transition bootstraps; terminated ones do not.
+            # An env whose episode ended on the last step was reset by this
+            # one (NEXT_STEP autoreset): its "transition" from the episode's
+            # last observation to the new first one never happened and is
+            # not stored. A terminated episode ends with done=1; a truncated
+            # one's last transition has done=0, so that it bootstraps.
             replay_buffer.add(obs, actions, rewards, next_obs, terminations, autoreset)
-            autoreset, obs = terminations | truncations, next_obs
-            if "episode" in infos:
-                log_episodes(writer, infos, global_step, recent_returns)
+            autoreset = terminations | truncations
+            # For an env that has just ended, next_obs is its last observation,
+            # not a reset one: the next step ignores the action it gets.
+            obs = next_obs
+            logger.episodes(infos, global_step)
 
             if global_step > learning_starts:
                 for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
@@ -289,231 +360,223 @@ def main(args: Args):
                     loss, q_values = td_update(q_network, target_network, optimizer, batch, args.gamma, args.double_dqn)
                 for _ in range(crossings(global_step, args.num_envs, args.target_network_frequency)):
                     update_target(target_network, q_network, args.tau)
-            if args.eval_frequency and (crossings(global_step, args.num_envs, args.eval_frequency) or
-                                        global_step >= args.total_timesteps):  # and at the end
-                log_evaluation(writer, q_network, args, run_name, global_step, best)
-            if crossings(global_step, args.num_envs, 100):
-                log_step(writer, args, global_step, start, recent_returns, epsilon, loss, q_values)
-            if args.checkpoint_frequency and crossings(global_step, args.num_envs, args.checkpoint_frequency):
-                save()
+
+            logger.evaluate(q_network, global_step)  # if due
+            logger.step(global_step, epsilon, loss, q_values)  # every 100 steps
+            if interrupt.signum or checkpoint_due(args, global_step):
+                save_checkpoint(run_name, parts, args, rng, logger, global_step, exploration_steps)
             if interrupt.signum:
                 break
-        if interrupt.signum or args.checkpoint_frequency and not crossings(global_step, args.num_envs, args.checkpoint_frequency):
-            save()  # the last step's checkpoint, unless the loop has just written it
-    log_step(writer, args, global_step, start, recent_returns)
+    logger.progress(global_step, final=True)
     envs.close()
     if args.save_model and not interrupt.signum:
-        save_model(q_network, args, run_name, writer)
-    writer.close()
-    if interrupt.signum:
-        print(f"checkpoint written at step {global_step:,}; resume with: "
-              f"python {SCRIPT} --resume runs/{run_name}/checkpoint.pt", flush=True)
-        raise SystemExit(128 + interrupt.signum)
-    return dict(run_name=run_name, **parts)  # what was trained, for tests and notebooks that call main()
+        save_model(q_network, args, run_name, logger.writer)
+    logger.writer.close()
+    interrupt.exit(run_name, global_step)
+    return dict(run_name=run_name, **parts)  # for tests and notebooks that call main()
 
 
-# ---------------------------------------------------------------- plumbing: checks, loading, checkpoints, logs, video
+# ================================================================ part 2: run support
+# The same text in dqn.py, dqn_polyak.py and dqn_atari.py (benchmark/sync_part2.py copies it from dqn.py):
+# input checks, loading, checkpoints, interrupts, logging and video. What differs between the scripts
+# (SCRIPT, NETWORK, Args, check_env, the replay memory) is defined in part 1.
 def require(condition, message: str):
+    """Unless the condition holds, stops the script with one sentence."""
     if not condition:
         raise SystemExit(f"{SCRIPT}: error: {message}")
 
 
-CHECKS = [  # (flags, holds when the value is valid, what the value must be)
-    ("total_timesteps num_envs buffer_size batch_size target_network_frequency train_frequency eval_episodes",
-     lambda v: v > 0, "a positive integer"),
+CHECKS = [  # (flags, which values are valid, what a value must be); a flag that a script lacks is skipped
+    ("total_timesteps num_envs buffer_size batch_size train_frequency", lambda v: v > 0, "a positive integer"),
+    ("target_network_frequency eval_episodes", lambda v: v > 0, "a positive integer"),
     ("checkpoint_frequency eval_frequency torch_threads", lambda v: v >= 0, "0 or more"),
-    ("learning_rate", lambda v: 0 < v < float("inf"), "a positive number"),  # written so that nan fails too
+    ("learning_rate", lambda v: 0 < v < float("inf"), "a positive number"),  # nan fails it too
     ("seed", lambda v: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
-    ("exp_name", lambda v: v not in ("", ".", "..") and not {"/", "\0"} & set(v), "a file name (no '/')"),
-    ("hidden_sizes", lambda v: v and min(v) > 0, "one or more positive integers"),
+    ("exp_name", lambda v: v not in ("", ".", "..") and "/" not in v and "\0" not in v, "a file name (no '/')"),
+    ("hidden_sizes", lambda v: len(v) > 0 and min(v) > 0, "one or more positive integers"),
     ("exploration_fraction tau", lambda v: 0 < v <= 1, "in (0, 1]"),
     ("gamma start_e end_e eval_epsilon", lambda v: v is None or 0 <= v <= 1, "in [0, 1]"),
 ]
+# A resumed run takes these flags from the command line (bf16 is dqn_atari.py's); --total-timesteps (which may
+# only be raised) and the evaluation's flags default to the checkpoint's; the others are fixed by it.
+RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_only", "model_path", "resume"}
+RUN_FLAGS |= {"checkpoint_frequency", "checkpoint_buffer", "torch_deterministic"}
+CHANGEABLE = {"total_timesteps", "eval_frequency", "eval_episodes", "eval_epsilon"}
+MODEL_FLAGS = {"env_id", "hidden_sizes"}  # a model is evaluated on its environment, with its network
 
 
-def check_and_load(args: Args):
-    """One sentence for every bad input, before anything is made; returns the env's spaces and the checkpoint
-    (--resume) or model (--eval-only) to start from."""
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def check_and_load(args: Args, check_env, bytes_per_entry):
+    """One sentence for a bad input, before anything is made. Returns the env's spaces (part 1's check_env), and
+    the checkpoint of --resume and the model of --eval-only (else None)."""
+    values = asdict(args)
     for names, valid, phrase in CHECKS:
-        for name in names.split():
-            require(valid(getattr(args, name)), f"--{name.replace('_', '-')} must be {phrase}, got {getattr(args, name)}.")
-    require(args.batch_size <= args.buffer_size,
-            f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size}).")
-    require(args.learning_starts >= args.batch_size, f"--learning-starts ({args.learning_starts}) must be at least "
-            f"--batch-size ({args.batch_size}), so that the first minibatch can be sampled.")
-    require(args.model_path or not args.eval_only, "--eval-only needs --model-path PATH, a model saved by --save-model.")
-    checkpoint = check_saved(args, load(args.resume, "--resume"), "--resume") if args.resume and not args.eval_only else None
-    model = check_saved(args, load(args.model_path, "--model-path"), "--model-path") if args.eval_only else None
-    obs_space, act_space = check_env(args.env_id, args.capture_video)
-    if model is None:
-        check_memory(args.buffer_size, ReplayBuffer.bytes_per_entry(obs_space.shape))
-        warn_if_nothing_is_learned(args)
+        for name in [name for name in names.split() if name in values]:
+            require(valid(values[name]), f"{flag(name)} must be {phrase}, got {values[name]!r}.")
+    require(
+        args.batch_size <= args.buffer_size,
+        f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size}).",
+    )
+    require(
+        args.learning_starts >= args.batch_size,
+        f"--learning-starts ({args.learning_starts}) must be at least --batch-size ({args.batch_size}).",
+    )
+    require(args.model_path or not args.eval_only, "--eval-only needs --model-path, a model saved by --save-model.")
+    checkpoint = None
+    model = None
+    if args.eval_only:
+        model = load_model(args.model_path)
+        check_same(args, model, MODEL_FLAGS, "the model's", "a model is evaluated where it was trained")
+    elif args.resume:
+        checkpoint = load_checkpoint(args.resume)
+        fixed = checkpoint["args"].keys() - RUN_FLAGS - CHANGEABLE
+        check_same(args, checkpoint, fixed, "the checkpoint's", "a resumed run keeps its algorithm and shapes")
+        step = checkpoint["global_step"]
+        require(
+            args.total_timesteps >= step,
+            f"--total-timesteps {args.total_timesteps} is below the checkpoint's "
+            f"step {step}: it may only be raised, to extend the run.",
+        )
+    obs_space, act_space = check_env(args)
+    if not args.eval_only:
+        check_memory(args.buffer_size, bytes_per_entry(obs_space.shape))
     return obs_space, act_space, checkpoint, model
 
 
-def check_env(env_id: str, capture_video: bool):
-    """Make the environment once to see that DQN on an MLP can run it; returns its spaces."""
-    try:
-        env = gym.make(env_id, **({"render_mode": "rgb_array"} if capture_video else {}))
-        if capture_video:  # rendering may need a package (pygame): find out now, not at the first video
-            env.reset(seed=0)
-            env.render()
-    except gym.error.DependencyNotInstalled as e:
-        require(False, f"{env_id} needs a package that is not installed: {e}")
-    except gym.error.Error as e:
-        require(False, f"{env_id} is an Atari game: use dqn_atari.py for it." if env_id.startswith("ALE/") or
-                "NoFrameskip" in env_id else f"unknown environment id '{env_id}' ({e}); `python -c 'import "
-                "gymnasium; gymnasium.pprint_registry()'` lists the ids.")
-    env.close()
-    obs_space, act_space = env.observation_space, env.action_space
-    require(isinstance(act_space, gym.spaces.Discrete) and act_space.start == 0,
-            f"{env_id} has the action space {act_space}; DQN needs discrete actions (Discrete, starting at 0).")
-    require(isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1,
-            f"{env_id} has the observation space {obs_space}; this MLP needs vectors (a 1-D Box)"
-            + (": use dqn_atari.py for images." if len(obs_space.shape or ()) == 3 else "."))
-    return obs_space, act_space
+def check_same(args: Args, saved: dict, names: set, whose: str, why: str):
+    for name in sorted(names & saved["args"].keys()):
+        value = getattr(args, name)
+        require(
+            value == saved["args"][name],
+            f"{flag(name)} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).",
+        )
 
 
 def check_memory(buffer_size: int, bytes_per_entry: int):
-    """Refuse a replay memory the machine cannot hold now, instead of failing (or swapping) later in the run."""
-    try:
-        with open("/proc/meminfo") as f:
-            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration):
+    """Refuses a replay memory that the machine cannot hold now, rather than failing (or swapping) later."""
+    if not os.path.exists("/proc/meminfo"):
         return  # not Linux: nothing to compare with
-    need = buffer_size * bytes_per_entry  # and ~1 GB for torch, the envs and the batches
-    require(need + 1.0e9 <= available, f"--buffer-size {buffer_size:,} needs {need / 1e9:.1f} GB of replay memory "
-            f"(+1 GB for the rest), but this machine has {available / 1e9:.1f} GB available: lower --buffer-size "
-            f"(e.g. --buffer-size {max(int((available - 1.5e9) / bytes_per_entry), 0)}).")
+    with open("/proc/meminfo") as f:
+        available = [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")][0]
+    need = buffer_size * bytes_per_entry  # and about 1 GB for torch, the envs and the batches
+    fits = max(int((available - 1.5e9) / bytes_per_entry), 0)
+    require(
+        need + 1e9 <= available,
+        f"--buffer-size {buffer_size:,} needs {need / 1e9:.1f} GB of replay memory "
+        f"(+1 GB), but {available / 1e9:.1f} GB are available: lower --buffer-size (e.g. --buffer-size {fits}).",
+    )
 
 
-def warn_if_nothing_is_learned(args: Args):
-    last_step = -(-args.total_timesteps // args.num_envs) * args.num_envs  # the loop's last step
-    if args.learning_starts >= last_step:  # allowed: filling the memory, a random baseline, timing start-up
-        print(f"{SCRIPT}: warning: --learning-starts {args.learning_starts} is not below the run's last step "
-              f"{last_step} (--total-timesteps, --num-envs): this run acts and fills the memory, and learns nothing.",
-              file=sys.stderr, flush=True)
-
-
-def load(path: str, flag: str) -> dict:
-    """A model (--model-path) or a checkpoint (--resume, which takes its run directory too) of this script.
-    A checkpoint holds a model, so --eval-only takes one as well."""
-    resume, what = flag == "--resume", "checkpoint" if flag == "--resume" else "model"
-    path = os.path.join(path, "checkpoint.pt") if resume and os.path.isdir(path) else path
-    require(os.path.isfile(path), f"{flag} {path} {'is a directory' if os.path.isdir(path) else 'does not exist'} "
-            f"({what}s are written to runs/RUN/{'checkpoint.pt' if resume else 'EXP_NAME.pt by --save-model'}).")
+def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
+    """A checkpoint or a model (a run directory: its checkpoint) whose `key` is `expected`, or one sentence."""
+    if os.path.isdir(path):
+        path = os.path.join(path, "checkpoint.pt")
+    require(os.path.exists(path), f"{flag} {path} does not exist.")
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception:
-        saved = require(False, f"{flag} {path} is not a readable {what} file (truncated, corrupted or not a torch file).")
-    require(isinstance(saved, dict) and {"script", "network", "args", "q_network"} <= saved.keys(),
-            f"{flag} {path} is not a {what} saved by {SCRIPT}.")
-    require(saved["script"] == SCRIPT if resume else saved["network"] == NETWORK, f"{flag} {path} is a {what} saved "
-            f"by {saved['script']}: {'resume' if resume else 'evaluate'} it with that script.")
+        saved = None
+    require(saved is not None, f"{flag} {path} is not a readable {what} file (truncated, corrupted or not torch's).")
+    keys = {"script", "network", "args", "q_network"}
+    require(isinstance(saved, dict) and keys <= saved.keys(), f"{flag} {path} is not a {what} saved by {SCRIPT}.")
+    require(saved[key] == expected, f"{flag} {path} is a {what} saved by {saved['script']}: use that script.")
     return saved
 
 
-# On a resume these flags come from the command line; --total-timesteps (which may only be raised) and the
-# evaluation's flags default to the checkpoint's; every other flag is the algorithm or a shape, fixed by it.
-RUN_FLAGS = set("cuda torch_threads capture_video save_model eval_only model_path checkpoint_frequency checkpoint_buffer "
-                "skip_failed_checkpoints resume torch_deterministic".split())
-CHANGEABLE = {"total_timesteps", "eval_frequency", "eval_episodes", "eval_epsilon"}
+def load_checkpoint(path: str) -> dict:
+    return load(path, "--resume", "checkpoint", "script", SCRIPT)
+
+
+def load_model(path: str) -> dict:  # saved by --save-model, a best model, or a checkpoint
+    return load(path, "--model-path", "model", "network", NETWORK)
 
 
 def parse_args(argv=None) -> Args:
-    """The command line. On --resume the checkpoint's flags are the defaults but for RUN_FLAGS, on --eval-only the
-    model's environment and network are: so what is typed is what differs from them."""
+    """The command line. With --resume the checkpoint's flags are the defaults, but for RUN_FLAGS; with --eval-only
+    the model's environment and network are. So what is typed is what differs from them."""
     args = tyro.cli(Args, args=argv)
-    path, flag = (args.model_path, "--model-path") if args.eval_only else (args.resume, "--resume")
-    if path:
-        saved_args = load(path, flag)["args"]
-        own = asdict(args).keys() - {"env_id", "hidden_sizes"} if args.eval_only else RUN_FLAGS
-        args = tyro.cli(Args, args=argv, default=Args(**{**saved_args, **{k: getattr(args, k) for k in own}}))
-    return args
+    if args.eval_only and args.model_path:
+        saved = load_model(args.model_path)["args"]
+        typed = asdict(args).keys() - MODEL_FLAGS
+    elif args.resume and not args.eval_only:
+        saved = load_checkpoint(args.resume)["args"]
+        typed = RUN_FLAGS & asdict(args).keys()
+    else:
+        return args
+    defaults = {**saved, **{name: getattr(args, name) for name in typed}}
+    return tyro.cli(Args, args=argv, default=Args(**defaults))
 
 
-def check_saved(args: Args, saved: dict, flag: str) -> dict:
-    """A resumed run keeps the checkpoint's algorithm and shapes; a model is evaluated on its environment and network."""
-    resume, what = flag == "--resume", "checkpoint" if flag == "--resume" else "model"
-    fixed = saved["args"].keys() - RUN_FLAGS - CHANGEABLE if resume else {"env_id", "hidden_sizes"}
-    why = "a resumed run keeps its algorithm and shapes" if resume else "a model is evaluated where it was trained"
-    for name in fixed & saved["args"].keys():
-        require(getattr(args, name) == saved["args"][name], f"--{name.replace('_', '-')} {getattr(args, name)} differs "
-                f"from the {what}'s {saved['args'][name]}: {why} (leave the flag out).")
-    require(not resume or args.total_timesteps >= saved["global_step"], f"--total-timesteps {args.total_timesteps} is "
-            f"below the checkpoint's step {saved.get('global_step')}: it may only be raised, to extend the run.")
-    return saved
+def save_checkpoint(run_name: str, parts: dict, args: Args, rng, logger, global_step: int, exploration_steps: float):
+    """Everything a resume needs to go on exactly where this step left off."""
+    state = {name: part.state_dict() for name, part in parts.items()}
+    if not args.checkpoint_buffer:
+        del state["replay_buffer"]
+    state.update(script=SCRIPT, network=NETWORK, args=asdict(args), run_name=run_name, global_step=global_step)
+    state.update(exploration_steps=exploration_steps, recent_returns=list(logger.recent_returns), best=logger.best)
+    state.update(rng=rng.bit_generator.state, python_rng=random.getstate(), torch_rng=torch.get_rng_state())
+    if torch.cuda.is_available():
+        state["cuda_rng"] = torch.cuda.get_rng_state_all()
+    write(f"runs/{run_name}/checkpoint.pt", state, f"the checkpoint of step {global_step:,}")
 
 
-def save_checkpoint(path: str, parts: dict, args: Args, rng: np.random.Generator, **counters):
-    state = {name: part.state_dict() for name, part in parts.items() if name != "replay_buffer" or args.checkpoint_buffer}
-    state.update(counters, script=SCRIPT, network=NETWORK, args=asdict(args), rng=rng.bit_generator.state,
-                 python_rng=random.getstate(), torch_rng=torch.get_rng_state(),
-                 cuda_rng=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [])
-    write(path, state, f"the checkpoint of step {counters['global_step']:,}", args.skip_failed_checkpoints)
+def checkpoint_due(args: Args, global_step: int) -> bool:
+    """Every `checkpoint_frequency` steps and at the last step."""
+    if not args.checkpoint_frequency:
+        return False
+    return global_step >= args.total_timesteps or crossings(global_step, args.num_envs, args.checkpoint_frequency) > 0
 
 
-def write(path: str, state: dict, what: str, keep_going: bool = False):
-    """To a temporary file, synced, then renamed over the old one: a crash at any instant leaves the previous
-    file or the new one, never half of one."""
+def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
+    """Puts a checkpoint's weights, optimizer, memory (if saved) and random states back. Returns the step, the
+    ε schedule's length (an extended run keeps it) and the step at which learning starts."""
+    for name, part in parts.items():
+        if name in checkpoint:
+            part.load_state_dict(checkpoint[name])
+    rng.bit_generator.state = checkpoint["rng"]
+    random.setstate(checkpoint["python_rng"])
+    torch.set_rng_state(checkpoint["torch_rng"])
+    if "cuda_rng" in checkpoint and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
+    logger.recent_returns.extend(checkpoint["recent_returns"])
+    logger.best = checkpoint["best"]
+    global_step = checkpoint["global_step"]
+    learning_starts = args.learning_starts
+    if "replay_buffer" not in checkpoint:  # a memory that was not saved is filled again before learning
+        learning_starts += global_step
+    return global_step, checkpoint["exploration_steps"], learning_starts
+
+
+def write(path: str, state: dict, what: str):
+    """To a temporary file, synced, then renamed over the old one: a crash at any instant leaves the old file or
+    the new one, never half of one. A full disk (or quota) stops the run with one sentence."""
     try:
         with open(f"{path}.tmp", "wb") as f:
             torch.save(state, f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(f"{path}.tmp", path)
-    except (OSError, RuntimeError) as e:  # torch.save follows a full disk's OSError with a RuntimeError
-        write_failed(e, what, f"{path}.tmp", keep_going)
-
-
-def write_failed(error: Exception, what: str, partial: str = "", keep_going: bool = False):
-    """A write that failed (a full disk, a quota): the partial file goes, one sentence says what failed, how much
-    room there is and what is intact, then the run stops, or goes on if asked to."""
-    cause = error if isinstance(error, OSError) else error.__context__
-    if not isinstance(cause, OSError):
-        raise error
-    written = os.path.getsize(partial) if os.path.isfile(partial) else 0
-    if os.path.isfile(partial):
-        os.remove(partial)
-    run_dir = os.path.dirname(partial)
-    kept = os.path.join(run_dir, "checkpoint.pt")
-    intact = (f"the checkpoint of step {torch.load(kept, weights_only=True, mmap=True)['global_step']:,} is intact; "
-              f"make room, then resume with --resume {run_dir}{' --save-model' if what == 'the model' else ''}"
-              if os.path.exists(kept) else "no checkpoint of this run exists" if partial else
-              "the run's last checkpoint is intact; make room, then resume with --resume runs/RUN")
-    replaced = partial.removesuffix(".tmp")  # its last version is about the size this one needs
-    need = os.path.getsize(replaced) if partial and os.path.exists(replaced) else written
-    room = (f"{'about' if need > written else 'more than'} {need / 1e6:.2f} MB needed, " if need else "") + \
-        f"{shutil.disk_usage(run_dir or '.').free / 1e6:.2f} MB free"
-    message = f"could not write {what}{f' to {partial}' if partial else ''} ({cause.strerror}; {room}): {intact}"
-    if keep_going:
-        print(f"{SCRIPT}: warning: {message}; the run goes on (--skip-failed-checkpoints).", file=sys.stderr, flush=True)
-    else:
-        require(False, message + ".")
-
-
-def restore(checkpoint: dict, parts: dict, rng: np.random.Generator, recent_returns: deque, best: dict, args: Args):
-    """Puts a checkpoint's weights, optimizer, memory (if it has one) and random states back; returns the step, the
-    ε schedule's length (a resume that extends the run keeps it) and the step learning starts at."""
-    for name, part in parts.items():
-        if checkpoint.get(name) is not None:  # None: a memory not saved (--no-checkpoint-buffer)
-            part.load_state_dict(checkpoint[name])
-    if os.path.exists(tmp := f"runs/{checkpoint['run_name']}/checkpoint.pt.tmp"):
-        os.remove(tmp)  # a write the run was killed in
-    rng.bit_generator.state = checkpoint["rng"]
-    random.setstate(checkpoint["python_rng"])
-    torch.set_rng_state(checkpoint["torch_rng"])
-    if checkpoint["cuda_rng"]:
-        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
-    recent_returns.extend(checkpoint["recent_returns"])
-    best.update(checkpoint.get("best", {}))
-    step = checkpoint["global_step"]  # without its memory a resumed run fills it again before learning
-    return step, checkpoint["exploration_steps"], args.learning_starts + step * (checkpoint.get("replay_buffer") is None)
+    except (OSError, RuntimeError) as error:
+        cause = error.__context__ if isinstance(error, RuntimeError) else error  # torch.save wraps the OSError
+        if not isinstance(cause, OSError):
+            raise
+        if os.path.exists(f"{path}.tmp"):
+            os.remove(f"{path}.tmp")
+        run_dir = os.path.dirname(path)
+        intact = "no checkpoint of this run exists"
+        if os.path.exists(f"{run_dir}/checkpoint.pt"):
+            step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True, mmap=True)["global_step"]
+            intact = f"the checkpoint of step {step:,} is intact; make room, then resume with --resume {run_dir}"
+        require(False, f"could not write {what} to {path} ({cause.strerror}): {intact}.")
 
 
 class Interrupt:
-    """Ctrl-C or SIGTERM: finish the step, checkpoint, exit; a second one exits at once. Leaving the block, however
-    it is left, puts the handlers from before back."""
+    """Ctrl-C or SIGTERM finishes the step, checkpoints and exits; a second one exits at once. Leaving the block,
+    however it is left, puts the handlers from before back."""
+
     signum = 0
 
     def __enter__(self):
@@ -522,7 +585,7 @@ class Interrupt:
 
     def __exit__(self, *exc):
         for sig, handler in self.previous.items():
-            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)  # None: not set from Python
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: not set from Python
 
     def handle(self, signum, frame):
         if self.signum:
@@ -530,10 +593,15 @@ class Interrupt:
         self.signum = signum
         print(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)", flush=True)
 
+    def exit(self, run_name: str, global_step: int):
+        """After an interrupt: the command that resumes, and the signal's exit status."""
+        if self.signum:
+            show(f"checkpoint written at step {global_step:,}; resume with: python {SCRIPT} --resume runs/{run_name}")
+            raise SystemExit(128 + self.signum)
+
 
 def new_run(args: Args, create: bool) -> str:
-    """runs/{env}__{exp}__{seed}__{unix time}, created here and only here: a run started in the same second (a
-    sweep) gets a suffix instead of sharing a directory; --eval-only makes none."""
+    """runs/{env}__{exp}__{seed}__{time}, created (suffixed where a run started in the same second has it)."""
     name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     for run_name in [name, *(f"{name}-{k}" for k in range(2, 1000))]:
         try:
@@ -545,108 +613,168 @@ def new_run(args: Args, create: bool) -> str:
     require(False, f"runs/{name} and 998 suffixed directories exist already: clean up runs/.")
 
 
-def open_log(args: Args, run_name: str, start_step: int, device) -> SummaryWriter:
-    # a resumed run drops what the old run logged after its checkpoint: one continuous step axis
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=start_step + 1 if start_step else None)
-    if not start_step:  # a resumed run has them already
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-        hp = {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in asdict(args).items()}
-        for summary in hparams(hp, {"charts/episodic_return": float("nan"), "eval/episodic_return": float("nan")}):
-            writer.file_writer.add_summary(summary)
-    print(f"{SCRIPT}: run {run_name} on {device}{f', resumed at step {start_step:,}' if start_step else ''}; "
-          f"logs in runs/{run_name} (tensorboard --logdir runs)", flush=True)
-    return writer
+def reopen_run(checkpoint: dict) -> str:
+    """The resumed run's directory, rid of a checkpoint write that the run was killed in."""
+    run_name = checkpoint["run_name"]
+    if os.path.exists(f"runs/{run_name}/checkpoint.pt.tmp"):
+        os.remove(f"runs/{run_name}/checkpoint.pt.tmp")
+    return run_name
 
 
-def log_episodes(writer, infos: dict, global_step: int, recent_returns: deque):
-    ended = infos["_episode"]
-    for episodic_return, length in zip(infos["episode"]["r"][ended], infos["episode"]["l"][ended]):
-        writer.add_scalar("charts/episodic_return", episodic_return, global_step)
-        writer.add_scalar("charts/episodic_length", length, global_step)
-        recent_returns.append(float(episodic_return))
+def show(line: str):
+    """Prints a line; on a terminal, it first clears the progress line that is redrawn in place."""
+    if sys.stdout.isatty():
+        line = "\r\033[K" + line
+    print(line, flush=True)
 
 
-def log_step(writer, args: Args, global_step: int, start: tuple, recent_returns, epsilon=None, loss=None, q_values=None):
-    """Every 100 steps CleanRL's scalars and the progress line: redrawn in place every 0.1% of the run on a
-    terminal, a new line every 10% in a log file. Without epsilon: the run's last progress line."""
-    sps = (global_step - start[1]) / max(time.time() - start[0], 1e-9)
-    total, tty, final = args.total_timesteps, sys.stdout.isatty(), epsilon is None
-    if not final:
-        writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("charts/epsilon", epsilon, global_step)
+class Logger:
+    """TensorBoard with CleanRL's tags, the progress line, and the evaluations with the best model."""
+
+    def __init__(self, args: Args, run_name: str):
+        self.args = args
+        self.run_name = run_name
+        self.recent_returns = deque(maxlen=20)  # the progress line's mean return
+        self.best = {"value": -np.inf, "step": 0}  # the best evaluation so far
+
+    def open(self, global_step: int, device):
+        """The log, from this step on: a resumed run drops what the old one logged after its checkpoint."""
+        self.start_time = time.time()
+        self.start_step = global_step
+        self.writer = SummaryWriter(f"runs/{self.run_name}", purge_step=global_step + 1 if global_step else None)
+        resumed = f", resumed at step {global_step:,}" if global_step else ""
+        if not global_step:  # the flags, as a table in the TEXT tab (a resumed run has it)
+            rows = "\n".join(f"|{name}|{value}|" for name, value in asdict(self.args).items())
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
+        show(f"{SCRIPT}: run {self.run_name} on {device}{resumed}: tensorboard --logdir runs")
+
+    def episodes(self, infos: dict, global_step: int):
+        """Each training episode that ended on this step."""
+        if "episode" not in infos:
+            return
+        for i in np.flatnonzero(infos["_episode"]):
+            self.writer.add_scalar("charts/episodic_return", infos["episode"]["r"][i], global_step)
+            self.writer.add_scalar("charts/episodic_length", infos["episode"]["l"][i], global_step)
+            self.recent_returns.append(float(infos["episode"]["r"][i]))
+
+    def step(self, global_step: int, epsilon: float, loss, q_values):
+        """Every 100 steps: CleanRL's scalars, and the progress line (redrawn in place every 0.1% of the run on a
+        terminal, printed every 10% into a file)."""
+        if not crossings(global_step, self.args.num_envs, 100):
+            return
+        self.writer.add_scalar("charts/SPS", self.sps(global_step), global_step)
+        self.writer.add_scalar("charts/epsilon", epsilon, global_step)
         if loss is not None:
-            writer.add_scalar("losses/td_loss", loss.item(), global_step)
-            writer.add_scalar("losses/q_values", q_values.mean().item(), global_step)
-        per = 1000 if tty else 10
-        if global_step >= total or per * global_step // total == per * (global_step - 100) // total:
-            return  # the 100% line is the final one
-    mean = f"{np.mean(recent_returns):9.2f}" if recent_returns else "        -"
-    eta = f"{(left := round((total - global_step) / max(sps, 1e-9))) // 3600:02d}:{left // 60 % 60:02d}:{left % 60:02d}"
-    line = (f"step {global_step:>{len(f'{total:,}')},}/{total:,} {100 * global_step / total:5.1f}% | {sps:6,.0f} SPS"
-            f" | mean return (last 20) {mean} | ETA {eta}")
-    print("\r" + line if tty else line, end="\n" if final or not tty else "", flush=True)
+            self.writer.add_scalar("losses/td_loss", loss.item(), global_step)
+            self.writer.add_scalar("losses/q_values", q_values.mean().item(), global_step)
+        total = self.args.total_timesteps
+        parts = 1000 if sys.stdout.isatty() else 10
+        if global_step < total and parts * global_step // total > parts * (global_step - 100) // total:
+            self.progress(global_step, final=False)  # the 100% line is the last one
+
+    def sps(self, global_step: int) -> float:
+        return (global_step - self.start_step) / max(time.time() - self.start_time, 1e-9)
+
+    def progress(self, global_step: int, final: bool):
+        total = self.args.total_timesteps
+        mean = f"{np.mean(self.recent_returns):9.2f}" if self.recent_returns else "        -"
+        minutes, seconds = divmod(round((total - global_step) / max(self.sps(global_step), 1e-9)), 60)
+        hours, minutes = divmod(minutes, 60)
+        width = len(f"{total:,}")
+        line = (
+            f"step {global_step:>{width},}/{total:,} {100 * global_step / total:5.1f}% | "
+            f"{self.sps(global_step):6,.0f} SPS | mean return (last 20) {mean} | "
+            f"ETA {hours:02d}:{minutes:02d}:{seconds:02d}"
+        )
+        if sys.stdout.isatty() and not final:
+            print("\r" + line, end="", flush=True)
+        else:
+            show(line)
+
+    def evaluate(self, q_network, global_step: int):
+        """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
+        every = self.args.eval_frequency
+        if (
+            not every
+            or global_step < self.args.total_timesteps
+            and not crossings(global_step, self.args.num_envs, every)
+        ):
+            return
+        _, means = evaluate(q_network, self.args, self.run_name)
+        for tag, value in means.items():
+            self.writer.add_scalar(f"eval/{tag}", value, global_step)
+        if means["episodic_return"] > self.best["value"]:
+            self.best = {"value": means["episodic_return"], "step": global_step}
+            model = dict(script=SCRIPT, network=NETWORK, args=asdict(self.args), q_network=q_network.state_dict())
+            path = f"runs/{self.run_name}/{self.args.exp_name}_best.pt"
+            write(path, {**model, "best": self.best}, f"the best model (step {global_step:,})")
 
 
-def save_model(q_network, args: Args, run_name: str, writer):
-    model_path = f"runs/{run_name}/{args.exp_name}.pt"
-    write(model_path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
-    print(f"model saved to {model_path}")
-    if not args.eval_frequency:  # CleanRL's final evaluation: each episode at steps 0, 1, ... (else the loop's last one)
-        for idx, episodic_return in enumerate(evaluate(q_network, args, run_name)[0]):
+def save_model(q_network, args: Args, run_name: str, writer: SummaryWriter):
+    """--save-model: the network, then CleanRL's final evaluation (unless --eval-frequency made one at the end),
+    each episode's return at steps 0, 1, ..."""
+    path = f"runs/{run_name}/{args.exp_name}.pt"
+    write(path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
+    show(f"model saved to {path}")
+    if not args.eval_frequency:
+        returns, _ = evaluate(q_network, args, run_name)
+        for idx, episodic_return in enumerate(returns):
             writer.add_scalar("eval/episodic_return", episodic_return, idx)
 
 
-def log_evaluation(writer, q_network, args: Args, run_name: str, global_step: int, best: dict):
-    means = evaluate(q_network, args, run_name)[1]
-    for tag, value in means.items():
-        writer.add_scalar(f"eval/{tag}", value, global_step)
-    if means["episodic_return"] > best["value"]:
-        best.update(value=means["episodic_return"], step=global_step)
-        write(f"runs/{run_name}/{args.exp_name}_best.pt", dict(script=SCRIPT, network=NETWORK, args=asdict(args),
-              q_network=q_network.state_dict(), best=best), f"the best model (step {global_step:,})")
-
-
 class VideoRecorder(gym.Wrapper):
-    """Writes episodes 0, 1, 8, 27, ..., 1000, 2000, ... (gymnasium's capped cubic schedule) to MP4 files with
-    OpenCV, as gymnasium's RecordVideo would with moviepy."""
+    """Records episodes 0, 1, 8, 27, ..., 1000, 2000, ... (gymnasium's schedule) to MP4 files with OpenCV, as
+    gymnasium's RecordVideo does with moviepy."""
 
     def __init__(self, env, folder: str):
         super().__init__(env)
-        self.folder, self.episode, self.video = folder, -1, None
+        self.folder = folder
+        self.episode = -1
+        self.video = None
 
     def reset(self, **kwargs):
         result = self.env.reset(**kwargs)
-        self.close(episode_only=True)
+        self.close_video()
         self.episode += 1
         k = self.episode
-        if round(k ** (1 / 3)) ** 3 == k if k < 1000 else k % 1000 == 0:
+        if k < 1000 and round(k ** (1 / 3)) ** 3 == k or k % 1000 == 0:
             os.makedirs(self.folder, exist_ok=True)
-            self.video = cv2.VideoWriter(os.path.join(self.folder, f"episode-{k}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
-                                         self.env.metadata.get("render_fps") or 30, self.env.render().shape[1::-1])
-        return self.write(result)
+            path = os.path.join(self.folder, f"episode-{k}.mp4")
+            fps = self.env.metadata.get("render_fps") or 30
+            height, width = self.env.render().shape[:2]
+            self.video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+        return self.record(result)
 
     def step(self, action):
-        return self.write(self.env.step(action))
+        return self.record(self.env.step(action))
 
-    def write(self, result):
+    def record(self, result):
         if self.video is not None:
-            self.video.write(self.env.render()[..., ::-1])  # OpenCV wants BGR
+            self.video.write(self.env.render()[..., ::-1])  # OpenCV takes BGR
         return result
 
-    def close(self, episode_only=False):
+    def close_video(self):
         if self.video is not None:
             self.video.release()
             self.video = None
-        if not episode_only:
-            super().close()
+
+    def close(self):
+        self.close_video()
+        super().close()
+
+
+def ignore_full_disk(hook):
+    """threading.excepthook: a thread that meets a full disk (TensorBoard's writer, first) stays quiet, since the
+    main thread's next write meets the same error and says it in one sentence."""
+    if not (issubclass(hook.exc_type, OSError) and hook.exc_value.errno in (errno.ENOSPC, errno.EDQUOT)):
+        threading.__excepthook__(hook)
 
 
 if __name__ == "__main__":
-    # TensorBoard's writer thread meets a full disk first; the next write in the loop raises its error again, below
-    threading.excepthook = lambda hook: None if issubclass(hook.exc_type, OSError) else threading.__excepthook__(hook)
+    threading.excepthook = ignore_full_disk
     try:
         main(parse_args())
     except OSError as e:
         if e.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
-        write_failed(e, "the TensorBoard log")
+        require(False, f"could not write the TensorBoard log ({e.strerror}): make room, then resume with --resume RUN.")

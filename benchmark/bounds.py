@@ -14,6 +14,7 @@
    backward) against everything else (the other ops, autograd, the optimizer's Python, dispatch).
 Output: benchmark/results/bounds.txt. Run on an otherwise idle machine.
 """
+
 import argparse
 import os
 import statistics
@@ -30,9 +31,18 @@ ARITHMETIC = {"aten::addmm", "aten::mm", "aten::mkldnn_convolution", "aten::conv
 
 
 def whole_runs(cli, out):
-    cases = [("CartPole-v1", "dqn", ["--total-timesteps", "100000"], 100000, 1, 10000, 10),
-             ("BreakoutNoFrameskip-v4", "dqn_atari", ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", "7000",
-              "--buffer-size", "100000"], 7000, None, 1000, 4)]
+    cases = [
+        ("CartPole-v1", "dqn", ["--total-timesteps", "100000"], 100000, 1, 10000, 10),
+        (
+            "BreakoutNoFrameskip-v4",
+            "dqn_atari",
+            ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", "7000", "--buffer-size", "100000"],
+            7000,
+            None,
+            1000,
+            4,
+        ),
+    ]
     for env_id, script, flags, total, threads, learning_starts, train_frequency in cases:
         programs = [("this project", "ours", []), ("CleanRL 1.2.0", "cleanrl", [])]
         programs += [("this project --bf16", "ours", ["--bf16"])] if script == "dqn_atari" else []
@@ -41,14 +51,21 @@ def whole_runs(cli, out):
             for name, program, extra in programs:
                 for learning in (True, False) if not extra else (True,):
                     starts = learning_starts if learning else total
-                    _, run_dir = timed_run(program, script, [*flags, *extra, "--learning-starts", str(starts)],
-                                           os.path.join(WORK, "bounds", program), threads)
+                    _, run_dir = timed_run(
+                        program,
+                        script,
+                        [*flags, *extra, "--learning-starts", str(starts)],
+                        os.path.join(WORK, "bounds", program),
+                        threads,
+                    )
                     # from the episode points: CleanRL logs charts/SPS only while it learns
                     sps = learning_sps(run_dir, learning_starts, "charts/episodic_return")
                     times.setdefault((name, learning), []).append(1e6 / sps)
-        out(f"\n{script}.py on {env_id}: {' '.join(flags)}, learning from {learning_starts:,} (or never), one "
+        out(
+            f"\n{script}.py on {env_id}: {' '.join(flags)}, learning from {learning_starts:,} (or never), one "
             f"gradient step every {train_frequency} steps; OMP_NUM_THREADS={threads or 'unset (torch default)'}; "
-            f"median of {cli.rounds} rounds, µs per environment step past step {learning_starts + 1000:,}")
+            f"median of {cli.rounds} rounds, µs per environment step past step {learning_starts + 1000:,}"
+        )
         out("program | without learning | with learning | learning adds, per gradient step | rounds (with)")
         median = {key: statistics.median(values) for key, values in times.items()}
         for name, _, extra in programs:
@@ -60,28 +77,49 @@ def whole_runs(cli, out):
                 out(f"{name} | {without:,.1f} | {with_:,.1f} | {(with_ - without) * train_frequency:,.1f} | {rounds}")
         ours, ours_acting = median[("this project", True)], median[("this project", False)]
         theirs = median[("CleanRL 1.2.0", True)]
-        out(f"ratio with learning: {theirs / ours:.2f}×. For 2×, ours would need {theirs / 2:,.1f} µs a step; "
+        out(
+            f"ratio with learning: {theirs / ours:.2f}×. For 2×, ours would need {theirs / 2:,.1f} µs a step; "
             f"for 2.5×, {theirs / 2.5:,.1f}; ours spends {ours_acting:,.1f} without learning and "
-            f"{ours - ours_acting:,.1f} on learning")
+            f"{ours - ours_acting:,.1f} on learning"
+        )
+
 
 def gradient_step(out):
     import dqn
     import dqn_atari
     from torch.profiler import ProfilerActivity, profile
+
     rng = np.random.default_rng(0)
     cases = []
     obs = torch.as_tensor(rng.standard_normal((2, 128, 4)), dtype=torch.float32)
-    cases.append(("dqn.py, CartPole-v1 shapes (4 -> 120 -> 84 -> 2, batch 128), 1 thread", 1,
-                  lambda: dqn.QNetwork(4, 2, (120, 84)), (obs[0], torch.from_numpy(rng.integers(2, size=128)),
-                  torch.ones(128), obs[1], torch.zeros(128)), 2.5e-4, []))
+    cases.append(
+        (
+            "dqn.py, CartPole-v1 shapes (4 -> 120 -> 84 -> 2, batch 128), 1 thread",
+            1,
+            lambda: dqn.QNetwork(4, 2, (120, 84)),
+            (obs[0], torch.from_numpy(rng.integers(2, size=128)), torch.ones(128), obs[1], torch.zeros(128)),
+            2.5e-4,
+            [],
+        )
+    )
     frames = torch.from_numpy(rng.integers(0, 256, size=(2, 32, 4, 84, 84), dtype=np.uint8))
     atari_batch = (frames[0], torch.from_numpy(rng.integers(4, size=32)), torch.ones(32), frames[1], torch.zeros(32))
     for bf16 in (False, True):
-        cases.append((f"dqn_atari.py, the Nature CNN (batch 32), {'--bf16' if bf16 else 'fp32'}, "
-                      f"{torch.get_num_threads()} threads", 0,
-                      lambda: dqn_atari.QNetwork(4).to(memory_format=torch.channels_last), atari_batch, 1e-4, [bf16]))
-    out("\nour gradient step alone (td_update on a fixed minibatch): median wall time of a call, and under "
-        "torch.profiler the matmul and convolution kernels' share")
+        cases.append(
+            (
+                f"dqn_atari.py, the Nature CNN (batch 32), {'--bf16' if bf16 else 'fp32'}, "
+                f"{torch.get_num_threads()} threads",
+                0,
+                lambda: dqn_atari.QNetwork(4).to(memory_format=torch.channels_last),
+                atari_batch,
+                1e-4,
+                [bf16],
+            )
+        )
+    out(
+        "\nour gradient step alone (td_update on a fixed minibatch): median wall time of a call, and under "
+        "torch.profiler the matmul and convolution kernels' share"
+    )
     out("case | µs a call | arithmetic (matmul, convolution) | the rest")
     for name, threads, make, batch, lr, extra in cases:
         previous = torch.get_num_threads()
@@ -122,6 +160,7 @@ def main():
     with output(cli.out) as out:
         gradient_step(out)
         whole_runs(cli, out)
+
 
 if __name__ == "__main__":
     main()

@@ -2,6 +2,7 @@
 
     python benchmark/compare.py --what speed       # CartPole-v1 500k steps and Breakout 7k steps, 3 rounds each
     python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000 --envs cartpole --no-sb3
+    python benchmark/compare.py --what speed --before HEAD~3   # and our scripts at a git revision, in each round
     python benchmark/compare.py --what returns     # CartPole-v1, Acrobot-v1, MountainCar-v0, seeds 1-3, 500k steps
     python benchmark/compare.py --what atari-returns   # Breakout, seed 1, README's 250k-step schedule (~75 min)
 
@@ -23,6 +24,7 @@ atari-returns: both programs' dqn_atari.py on Breakout, seed 1, with the same fl
 fp32 since CleanRL has no bf16), both at once with one thread each; the mean of the last 100 episodes.
 Outputs go to benchmark/results/compare_{speed,returns,atari_returns}.txt; run on an otherwise idle machine.
 """
+
 import argparse
 import contextlib
 import glob
@@ -41,10 +43,39 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 VENV = os.path.join(HERE, ".venvs", "cleanrl-1.2.0")
-PACKAGES = ["torch==2.13.0", "gymnasium==0.29.1", "numpy==1.26.4", "stable-baselines3==2.3.2", "ale-py==0.10.2",
-            "opencv-python==4.10.0.84", "tensorboard==2.22.0", "setuptools"]  # setuptools: 1.2.0 imports distutils
+PACKAGES = [
+    "torch==2.13.0",
+    "gymnasium==0.29.1",
+    "numpy==1.26.4",
+    "stable-baselines3==2.3.2",
+    "ale-py==0.10.2",
+    "opencv-python==4.10.0.84",
+    "tensorboard==2.22.0",
+    "setuptools",
+]  # setuptools: 1.2.0 imports distutils
 WORK = os.path.join(HERE, "results", "work", "compare")
-NAMES = {"ours": "this project", "cleanrl": "CleanRL 1.2.0", "sb3": "SB3 2.3.2 DQN"}
+NAMES = {"ours": "this project", "before": "this project before", "cleanrl": "CleanRL 1.2.0", "sb3": "SB3 2.3.2 DQN"}
+SOURCES = {}  # program: the folder its scripts are run from, copied when the benchmark starts (see snapshot)
+
+
+def snapshot(before: str | None):
+    """Copies our scripts as they are now (and as they were at the git revision `before`) into results/work, so
+    that the rounds run the code of the benchmark's start, whatever is edited while they run."""
+    for program, revision in (("ours", None), ("before", before)):
+        if program == "before" and not revision:
+            continue
+        folder = os.path.join(WORK, "sources", program)
+        os.makedirs(folder, exist_ok=True)
+        for script in ("dqn.py", "dqn_atari.py"):
+            if revision:
+                text = subprocess.run(
+                    ["git", "show", f"{revision}:{script}"], cwd=ROOT, check=True, capture_output=True, text=True
+                ).stdout
+            else:
+                text = open(os.path.join(ROOT, script)).read()
+            with open(os.path.join(folder, script), "w") as f:
+                f.write(text)
+        SOURCES[program] = folder
 
 
 def cleanrl_python() -> str:
@@ -53,8 +84,10 @@ def cleanrl_python() -> str:
         print(f"installing CleanRL 1.2.0 into {os.path.relpath(VENV, ROOT)} (once)", flush=True)
         subprocess.run([sys.executable, "-m", "venv", VENV], check=True)
         subprocess.run([python, "-m", "pip", "install", "-q", *PACKAGES], check=True)
-        subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", "--ignore-requires-python", "cleanrl==1.2.0"],
-                       check=True)
+        subprocess.run(
+            [python, "-m", "pip", "install", "-q", "--no-deps", "--ignore-requires-python", "cleanrl==1.2.0"],
+            check=True,
+        )
         open(os.path.join(VENV, ".complete"), "w").close()
     return python
 
@@ -70,18 +103,21 @@ DQN("MlpPolicy", "CartPole-v1", learning_rate=2.5e-4, buffer_size=10000, learnin
 
 def command(program: str, script: str, flags: list[str]) -> list[str]:
     """The same run in each program (CleanRL's scripts take booleans as `--cuda False`)."""
-    if program == "ours":
-        return [sys.executable, os.path.join(ROOT, f"{script}.py"), "--no-cuda", *flags]
+    if program in ("ours", "before"):
+        return [sys.executable, os.path.join(SOURCES.get(program, ROOT), f"{script}.py"), "--no-cuda", *flags]
     if program == "sb3":  # only CartPole-v1 with dqn.py's defaults
         return [cleanrl_python(), "-c", SB3_DQN, flags[flags.index("--total-timesteps") + 1]]
     # ale-py 0.10 registers its games when imported, which gymnasium 0.29 does not do: import it, then run the script
-    launch = f"import runpy{', ale_py' if script == 'dqn_atari' else ''}; runpy.run_module('cleanrl.{script}', " \
-             "run_name='__main__', alter_sys=True)"
+    launch = (
+        f"import runpy{', ale_py' if script == 'dqn_atari' else ''}; runpy.run_module('cleanrl.{script}', "
+        "run_name='__main__', alter_sys=True)"
+    )
     return [cleanrl_python(), "-c", launch, "--cuda", "False", *flags]
 
 
-def timed_run(program: str, script: str, flags: list[str], cwd: str, threads: int | None,
-              name: str = "") -> tuple[float, str]:
+def timed_run(
+    program: str, script: str, flags: list[str], cwd: str, threads: int | None, name: str = ""
+) -> tuple[float, str]:
     """Runs one program to the end in `cwd`; returns its wall time and its run directory (the new one whose
     name starts with `name`: another run may be going on in the same directory)."""
     os.makedirs(cwd, exist_ok=True)
@@ -91,11 +127,13 @@ def timed_run(program: str, script: str, flags: list[str], cwd: str, threads: in
         env.pop("OMP_NUM_THREADS", None)
     start = time.perf_counter()
     with open(os.path.join(cwd, f"{program}.log"), "a") as log:
-        subprocess.run(command(program, script, flags), cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT,
-                       check=True)
+        subprocess.run(
+            command(program, script, flags), cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT, check=True
+        )
     seconds = time.perf_counter() - start
-    (run_dir,) = [d for d in set(glob.glob(os.path.join(cwd, "runs", "*"))) - before
-                  if os.path.basename(d).startswith(name)]
+    (run_dir,) = [
+        d for d in set(glob.glob(os.path.join(cwd, "runs", "*"))) - before if os.path.basename(d).startswith(name)
+    ]
     return seconds, run_dir
 
 
@@ -114,17 +152,38 @@ def learning_sps(run_dir: str, learning_starts: int, tag: str = "charts/SPS") ->
 
 
 def speed(cli, out):
-    cases = [("CartPole-v1", "dqn", ["--total-timesteps", str(cli.cartpole_steps)], 1, 10000),
-             ("BreakoutNoFrameskip-v4", "dqn_atari",
-              ["--env-id", "BreakoutNoFrameskip-v4", "--total-timesteps", str(cli.atari_steps), "--learning-starts",
-               "1000", "--buffer-size", "100000"], None, 1000)]
+    cases = [
+        ("CartPole-v1", "dqn", ["--total-timesteps", str(cli.cartpole_steps)], 1, 10000),
+        (
+            "BreakoutNoFrameskip-v4",
+            "dqn_atari",
+            [
+                "--env-id",
+                "BreakoutNoFrameskip-v4",
+                "--total-timesteps",
+                str(cli.atari_steps),
+                "--learning-starts",
+                "1000",
+                "--buffer-size",
+                "100000",
+            ],
+            None,
+            1000,
+        ),
+    ]
     for env_id, script, flags, threads, learning_starts in cases:
         if env_id.split("-")[0].lower().removesuffix("noframeskip") not in cli.envs:
             continue
-        programs = ["ours", "cleanrl"] + (["sb3"] if script == "dqn" and cli.sb3 else [])
+        programs = ["ours", *(["before"] if "before" in SOURCES else []), "cleanrl"]
+        programs += ["sb3"] if script == "dqn" and cli.sb3 else []
         out(f"\n{script}.py on {env_id}: {' '.join(flags)}; OMP_NUM_THREADS={threads or 'unset (torch default)'}")
-        out("round | " + " | ".join(f"{NAMES[p]}: wall s, learning SPS" for p in programs) + " | ours faster than "
-            + ", ".join(NAMES[p] for p in programs[1:]) + ": ratio of wall times, of SPS")
+        out(
+            "round | "
+            + " | ".join(f"{NAMES[p]}: wall s, learning SPS" for p in programs)
+            + " | ours faster than "
+            + ", ".join(NAMES[p] for p in programs[1:])
+            + ": ratio of wall times, of SPS"
+        )
         ratios = {p: ([], []) for p in programs[1:]}
         for pair in range(1, cli.pairs + 1):
             results = {}
@@ -136,11 +195,17 @@ def speed(cli, out):
             for p in programs[1:]:
                 ratios[p][0].append(results[p][0] / ours)
                 ratios[p][1].append(ours_sps / results[p][1])
-            out(f"{pair} | " + " | ".join(f"{results[p][0]:.1f}, {results[p][1]:,.0f}" for p in programs) + " | "
-                + "; ".join(f"{ratios[p][0][-1]:.2f}×, {ratios[p][1][-1]:.2f}×" for p in programs[1:]))
+            out(
+                f"{pair} | "
+                + " | ".join(f"{results[p][0]:.1f}, {results[p][1]:,.0f}" for p in programs)
+                + " | "
+                + "; ".join(f"{ratios[p][0][-1]:.2f}×, {ratios[p][1][-1]:.2f}×" for p in programs[1:])
+            )
         for p in programs[1:]:
-            out(f"median over {cli.pairs} rounds: ours is {statistics.median(ratios[p][0]):.2f}× faster than {NAMES[p]} "
-                f"in wall time, {statistics.median(ratios[p][1]):.2f}× in learning-phase SPS")
+            out(
+                f"median over {cli.pairs} rounds: ours is {statistics.median(ratios[p][0]):.2f}× faster than {NAMES[p]} "
+                f"in wall time, {statistics.median(ratios[p][1]):.2f}× in learning-phase SPS"
+            )
 
 
 def returns(cli, out):
@@ -149,10 +214,14 @@ def returns(cli, out):
 
     def one(job):
         program, env_id, seed = job
-        cwd, done = os.path.join(WORK, "returns", program), os.path.join(WORK, "returns", program, f"{env_id}__{seed}.done")
+        cwd, done = (
+            os.path.join(WORK, "returns", program),
+            os.path.join(WORK, "returns", program, f"{env_id}__{seed}.done"),
+        )
         if not os.path.exists(done):
-            seconds, run_dir = timed_run(program, "dqn", ["--env-id", env_id, "--seed", str(seed)], cwd, 1,
-                                         f"{env_id}__dqn__{seed}__")
+            seconds, run_dir = timed_run(
+                program, "dqn", ["--env-id", env_id, "--seed", str(seed)], cwd, 1, f"{env_id}__dqn__{seed}__"
+            )
             with open(done, "w") as f:
                 f.write(f"{run_dir}\n{seconds:.1f}\n")
         run_dir, seconds = open(done).read().split()
@@ -160,8 +229,10 @@ def returns(cli, out):
 
     with ThreadPoolExecutor(cli.workers) as pool:
         finals = {job: (np.mean(last), seconds) for job, last, seconds in pool.map(one, jobs)}
-    out(f"\nfinal return (mean ± std over seeds {seeds} of each run's last-20-episode mean), both programs' dqn.py "
-        f"defaults, 500k steps, {cli.workers} runs at a time; each seed's in parentheses")
+    out(
+        f"\nfinal return (mean ± std over seeds {seeds} of each run's last-20-episode mean), both programs' dqn.py "
+        f"defaults, 500k steps, {cli.workers} runs at a time; each seed's in parentheses"
+    )
     out("| env | this project's dqn.py | CleanRL 1.2.0 dqn.py, run here | CleanRL published (3 seeds) |")
     out("|---|---|---|---|")
     for env_id in envs:
@@ -174,8 +245,20 @@ def returns(cli, out):
 
 def atari_returns(cli, out):
     env_id, seed = "BreakoutNoFrameskip-v4", 1
-    flags = ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(cli.atari_returns_steps),
-             "--learning-starts", "20000", "--exploration-fraction", "0.2", "--buffer-size", "100000"]
+    flags = [
+        "--env-id",
+        env_id,
+        "--seed",
+        str(seed),
+        "--total-timesteps",
+        str(cli.atari_returns_steps),
+        "--learning-starts",
+        "20000",
+        "--exploration-fraction",
+        "0.2",
+        "--buffer-size",
+        "100000",
+    ]
 
     def one(program):
         cwd = os.path.join(WORK, "atari_returns", program)
@@ -190,27 +273,34 @@ def atari_returns(cli, out):
 
     with ThreadPoolExecutor(2) as pool:
         results = list(pool.map(one, ["ours", "cleanrl"]))
-    out(f"\n{env_id}, seed {seed}, both programs' dqn_atari.py with {' '.join(flags[4:])}, fp32, OMP_NUM_THREADS=1, "
-        "both at once")
+    out(
+        f"\n{env_id}, seed {seed}, both programs' dqn_atari.py with {' '.join(flags[4:])}, fp32, OMP_NUM_THREADS=1, "
+        "both at once"
+    )
     out("| program | mean of the last 100 episodes (whole games) | best 100-episode mean | episodes | wall time |")
     out("|---|---|---|---|---|")
     for program, episodes, seconds in results:
         means = np.convolve(episodes, np.ones(100) / 100, mode="valid") if len(episodes) >= 100 else [np.nan]
-        out(f"| {'this project' if program == 'ours' else 'CleanRL 1.2.0'} | {np.mean(episodes[-100:]):.2f} | "
-            f"{np.max(means):.2f} | {len(episodes)} | {seconds / 60:.0f} min |")
+        out(
+            f"| {'this project' if program == 'ours' else 'CleanRL 1.2.0'} | {np.mean(episodes[-100:]):.2f} | "
+            f"{np.max(means):.2f} | {len(episodes)} | {seconds / 60:.0f} min |"
+        )
 
 
 @contextlib.contextmanager
 def output(path: str):
     """A function that prints a line and appends it to `path`, after the command line and the machine."""
     with open(path, "w") as f:
+
         def out(line):
             print(line, flush=True)
             f.write(line + "\n")
             f.flush()
 
-        out(f"# python benchmark/{os.path.basename(sys.argv[0])}{''.join(' ' + a for a in sys.argv[1:])}, "
-            f"{time.strftime('%Y-%m-%d')}")
+        out(
+            f"# python benchmark/{os.path.basename(sys.argv[0])}{''.join(' ' + a for a in sys.argv[1:])}, "
+            f"{time.strftime('%Y-%m-%d')}"
+        )
         out(f"machine: {machine()}")
         yield out
 
@@ -226,8 +316,10 @@ def main():
     parser.add_argument("--atari-returns-steps", type=int, default=250000)
     parser.add_argument("--workers", type=int, default=2, help="returns: runs at a time")
     parser.add_argument("--out", default=None, help="default: benchmark/results/compare_{what}.txt")
+    parser.add_argument("--before", metavar="REV", help="speed: our scripts at this git revision too, in each round")
     cli = parser.parse_args()
     cleanrl_python()
+    snapshot(cli.before)
     with output(cli.out or os.path.join(HERE, "results", f"compare_{cli.what.replace('-', '_')}.txt")) as out:
         {"speed": speed, "returns": returns, "atari-returns": atari_returns}[cli.what](cli, out)
 

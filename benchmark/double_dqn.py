@@ -15,6 +15,7 @@ episodes', mean ± std over seeds, and on CartPole the seeds below 475), the gap
 wall time of the runs; and {env}_overestimation.png, both estimates against steps, mean over seeds with
 the seeds' min-max band.
 """
+
 import argparse
 import glob
 import os
@@ -24,10 +25,10 @@ import sys
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from machine import machine  # noqa: E402  benchmark/machine.py, beside this script
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from machine import machine
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 EXPERIMENTS = {"dqn": [], "double_dqn": ["--double-dqn"]}  # exp name: extra flags
@@ -69,19 +70,41 @@ def main():
     os.makedirs(cli.out, exist_ok=True)
     if not cli.summarize_only:
         for exp, extra in EXPERIMENTS.items():
-            flags = " ".join(["--exp-name", exp, "--eval-frequency", "10000", "--total-timesteps",
-                              str(cli.total_timesteps), *extra])
-            subprocess.run([sys.executable, os.path.join(HERE, "run_grid.py"), "--scripts", "dqn.py", "--envs", *cli.envs,
-                            "--seeds", *map(str, cli.seeds), "--workers", str(cli.workers), "--root", cli.root,
-                            f"--flags={flags}"], check=True)
+            flags = " ".join(
+                ["--exp-name", exp, "--eval-frequency", "10000", "--total-timesteps", str(cli.total_timesteps), *extra]
+            )
+            subprocess.run(
+                [
+                    sys.executable,
+                    os.path.join(HERE, "run_grid.py"),
+                    "--scripts",
+                    "dqn.py",
+                    "--envs",
+                    *cli.envs,
+                    "--seeds",
+                    *map(str, cli.seeds),
+                    "--workers",
+                    str(cli.workers),
+                    "--root",
+                    cli.root,
+                    f"--flags={flags}",
+                ],
+                check=True,
+            )
 
-    lines = [f"# dqn.py with and without --double-dqn, {cli.total_timesteps:,} steps, seeds "
-             f"{cli.seeds[0]}–{cli.seeds[-1]}", "", f"machine: {machine()}", "",
-             "Final return: the last evaluation (10 episodes at ε = end_e, at the last step) and the last 20 training "
-             "episodes, mean ± std over seeds. Gap: the last evaluation's q_estimate − discounted_return, and its mean "
-             "over all evaluations of the run.", "",
-             "| env | experiment | seeds | last evaluation | last 20 training episodes | seeds below 475 (last evaluation) "
-             "| gap at the end | gap over the run | wall time a run |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# dqn.py with and without --double-dqn, {cli.total_timesteps:,} steps, seeds {cli.seeds[0]}–{cli.seeds[-1]}",
+        "",
+        f"machine: {machine()}",
+        "",
+        "Final return: the last evaluation (10 episodes at ε = end_e, at the last step) and the last 20 training "
+        "episodes, mean ± std over seeds. Gap: the last evaluation's q_estimate − discounted_return, and its mean "
+        "over all evaluations of the run.",
+        "",
+        "| env | experiment | seeds | last evaluation | last 20 training episodes | seeds below 475 (last evaluation) "
+        "| gap at the end | gap over the run | wall time a run |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     per_seed = []
     for env_id in cli.envs:
         fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -93,16 +116,22 @@ def main():
             last_train = [r["charts/episodic_return"][-20:, 1].mean() for r in found]
             gap = [r["eval/q_estimate"][:, 1] - r["eval/discounted_return"][:, 1] for r in found]
             below = f"{sum(v < 475 for v in last_eval)} of {len(found)}" if env_id == "CartPole-v1" else "–"
-            per_seed.append(f"- {env_id} {exp}: last evaluation {', '.join(f'{v:.1f}' for v in last_eval)}; last 20 "
-                            f"training episodes {', '.join(f'{v:.1f}' for v in last_train)}")
-            lines.append(f"| {env_id} | {exp} | {len(found)} | {mean_std(last_eval)} | {mean_std(last_train)} | {below} "
-                         f"| {mean_std([g[-1] for g in gap])} | {mean_std([np.nanmean(g) for g in gap])} "
-                         f"| {np.mean([r['wall'] for r in found]):.0f} s |")
+            per_seed.append(
+                f"- {env_id} {exp}: last evaluation {', '.join(f'{v:.1f}' for v in last_eval)}; last 20 "
+                f"training episodes {', '.join(f'{v:.1f}' for v in last_train)}"
+            )
+            lines.append(
+                f"| {env_id} | {exp} | {len(found)} | {mean_std(last_eval)} | {mean_std(last_train)} | {below} "
+                f"| {mean_std([g[-1] for g in gap])} | {mean_std([np.nanmean(g) for g in gap])} "
+                f"| {np.mean([r['wall'] for r in found]):.0f} s |"
+            )
             n = min(len(r["eval/q_estimate"]) for r in found)
             steps = found[0]["eval/q_estimate"][:n, 0]
             for tag, style in (("eval/q_estimate", "-"), ("eval/discounted_return", "--")):
                 values = np.stack([r[tag][:n, 1] for r in found])
-                label = f"{exp}: {'max_a Q(s, a), estimated' if tag == 'eval/q_estimate' else 'discounted return, actual'}"
+                label = (
+                    f"{exp}: {'max_a Q(s, a), estimated' if tag == 'eval/q_estimate' else 'discounted return, actual'}"
+                )
                 ax.plot(steps, values.mean(axis=0), style, color=color, label=label)
                 ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=color, alpha=0.12)
         ax.set_xlabel("environment steps")

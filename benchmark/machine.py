@@ -1,4 +1,5 @@
 """The machine a benchmark ran on, for the first line of its output: figures compare only within one machine."""
+
 import os
 
 

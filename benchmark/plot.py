@@ -12,6 +12,7 @@ table of the final return: mean ± std over seeds of each run's mean of its last
 the rows of this project's dqn.py and dqn_atari.py, CleanRL's published figure for its script of the
 same name (none beside variants such as dqn_polyak, whose algorithm CleanRL did not publish).
 """
+
 import argparse
 import collections
 import os
@@ -20,15 +21,18 @@ import re
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 # CleanRL's published results (3 seeds; dqn.py at 500k steps, dqn_atari.py at 10M), by (env, experiment name)
-CLEANRL = {("CartPole-v1", "dqn"): "488.69 ± 16.11", ("Acrobot-v1", "dqn"): "-91.54 ± 7.20",
-           ("MountainCar-v0", "dqn"): "-194.95 ± 8.48",
-           ("BreakoutNoFrameskip-v4", "dqn_atari"): "366.9 ± 39.9 (10M steps)",
-           ("PongNoFrameskip-v4", "dqn_atari"): "20.25 ± 0.41 (10M steps)"}
+CLEANRL = {
+    ("CartPole-v1", "dqn"): "488.69 ± 16.11",
+    ("Acrobot-v1", "dqn"): "-91.54 ± 7.20",
+    ("MountainCar-v0", "dqn"): "-194.95 ± 8.48",
+    ("BreakoutNoFrameskip-v4", "dqn_atari"): "366.9 ± 39.9 (10M steps)",
+    ("PongNoFrameskip-v4", "dqn_atari"): "20.25 ± 0.41 (10M steps)",
+}
 RUN = re.compile(r"^(?P<env>.+)__(?P<exp>[^_].*?)__(?P<seed>\d+)__(?P<time>\d+)(-\d+)?$")  # -2: same second
 
 
@@ -36,7 +40,7 @@ def find_runs(paths):
     """(env_id, exp_name, seed, run_dir) of every run directory under the paths."""
     found = []
     for path in paths:
-        for parent, dirs, files in os.walk(path):
+        for parent, _, files in os.walk(path):
             if any(f.startswith("events.out.tfevents") for f in files):
                 rel = os.path.relpath(parent, path)
                 rel = rel.split("runs" + os.sep, 1)[-1]  # ALE/Breakout-v5__... keeps its namespace
@@ -51,8 +55,11 @@ def episodes(run_dir):
     acc.Reload()
     events = acc.Scalars("charts/episodic_return") if "charts/episodic_return" in acc.Tags()["scalars"] else []
     first = min((e.wall_time for tag in acc.Tags()["scalars"] for e in acc.Scalars(tag)[:1]), default=0)
-    return (np.array([e.step for e in events]), np.array([e.wall_time - first for e in events]),
-            np.array([e.value for e in events]))
+    return (
+        np.array([e.step for e in events]),
+        np.array([e.wall_time - first for e in events]),
+        np.array([e.value for e in events]),
+    )
 
 
 def smooth(values, window=20):
@@ -98,15 +105,19 @@ def main():
         if (opts.envs and env_id not in opts.envs) or (opts.exps and exp_name not in opts.exps):
             continue
         data[env_id][exp_name][seed] = episodes(run_dir)
-    rows = [f"| env | script | seeds | final return (mean ± std of last-{opts.last} means) | CleanRL (published) |",
-            "|---|---|---|---|---|"]
+    rows = [
+        f"| env | script | seeds | final return (mean ± std of last-{opts.last} means) | CleanRL (published) |",
+        "|---|---|---|---|---|",
+    ]
     for env_id in sorted(data):
         for axis in ("steps", "time"):
             print(plot(env_id, data[env_id], axis, opts.out))
         for exp_name, runs in sorted(data[env_id].items()):
-            finals = [r[-opts.last:].mean() for _, (_, _, r) in sorted(runs.items()) if len(r)]
-            rows.append(f"| {env_id} | {exp_name} | {' '.join(map(str, sorted(runs)))} | "
-                        f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {CLEANRL.get((env_id, exp_name), '')} |")
+            finals = [r[-opts.last :].mean() for _, (_, _, r) in sorted(runs.items()) if len(r)]
+            rows.append(
+                f"| {env_id} | {exp_name} | {' '.join(map(str, sorted(runs)))} | "
+                f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {CLEANRL.get((env_id, exp_name), '')} |"
+            )
     table = "\n".join(rows) + "\n"
     with open(os.path.join(opts.out, "results.md"), "w") as f:
         f.write(table)

@@ -12,6 +12,7 @@ against an unprofiled run (the more Python calls a part makes, the more): compar
 part, not with benchmark/compare.py's wall times. Then each program's 20 functions of most own time.
 Output: benchmark/results/profile_compare.txt. Run on an otherwise idle machine.
 """
+
 import argparse
 import os
 import pstats
@@ -30,13 +31,22 @@ PARTS = {
     # CleanRL's loop is module-level code: its acting and learning forward passes are the same kind of call
     "acting and gradient steps (forwards, loss, backward, Adam)": (
         [("dqn.py", "select_actions"), ("dqn.py", "td_update")],
-        [("module.py", "_wrapped_call_impl"), ("discrete.py", "sample"), ("_tensor.py", "backward"),
-         ("optimizer.py", "wrapper"), ("functional.py", "mse_loss"), ("_compile.py", "_fn")]),
+        [
+            ("module.py", "_wrapped_call_impl"),
+            ("discrete.py", "sample"),
+            ("_tensor.py", "backward"),
+            ("optimizer.py", "wrapper"),
+            ("functional.py", "mse_loss"),
+            ("_compile.py", "_fn"),
+        ],
+    ),
     "storing a transition": ([("dqn.py", "add")], [("buffers.py", "add")]),
     "sampling a minibatch": ([("dqn.py", "sample")], [("buffers.py", "sample")]),
     "target update (CleanRL's: inline, in the rest)": ([("dqn.py", "update_target")], []),
-    "TensorBoard and console": ([("dqn.py", "log_step"), ("dqn.py", "log_episodes")],
-                                [("writer.py", "add_scalar"), ("{built-in method builtins.print}", "")]),
+    "TensorBoard and console": (
+        [("dqn.py", "step"), ("dqn.py", "episodes"), ("dqn.py", "evaluate")],
+        [("writer.py", "add_scalar"), ("{built-in method builtins.print}", "")],
+    ),
 }
 
 
@@ -53,8 +63,12 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=60000)
     cli = parser.parse_args()
-    lines = [f"# python benchmark/profile_compare.py {' '.join(sys.argv[1:])}", f"machine: {machine()}",
-             f"CartPole-v1, dqn.py defaults but --total-timesteps {cli.steps}, OMP_NUM_THREADS=1, under cProfile", ""]
+    lines = [
+        f"# python benchmark/profile_compare.py {' '.join(sys.argv[1:])}",
+        f"machine: {machine()}",
+        f"CartPole-v1, dqn.py defaults but --total-timesteps {cli.steps}, OMP_NUM_THREADS=1, under cProfile",
+        "",
+    ]
     profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         for program in ("ours", "cleanrl"):
@@ -62,8 +76,14 @@ def main():
             out = os.path.join(tmp, f"{program}.prof")
             run = cmd[1:] if program == "ours" else ["-m", "cleanrl.dqn", *cmd[3:]]  # cProfile takes -m, not -c
             cmd = [cmd[0], "-m", "cProfile", "-o", out, *run]
-            subprocess.run(cmd, cwd=tmp, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL, check=True)
+            subprocess.run(
+                cmd,
+                cwd=tmp,
+                env=dict(os.environ, OMP_NUM_THREADS="1"),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                check=True,
+            )
             profiles[program] = pstats.Stats(out)
         lines.append(f"{'part':<60} | {'ours: s, µs a step':>20} | {'CleanRL: s, µs a step':>22}")
         totals = {p: s.total_tt for p, s in profiles.items()}
@@ -74,11 +94,15 @@ def main():
             o, c = parts["ours"][part], parts["cleanrl"][part]
             lines.append(f"{part:<60} | {o:8.2f} {1e6 * o / cli.steps:11.1f} | {c:9.2f} {1e6 * c / cli.steps:12.1f}")
         rest = {p: totals[p] - sum(parts[p].values()) for p in profiles}
-        lines.append(f"{'the rest (start-up, the loop itself, ...)':<60} | {rest['ours']:8.2f} "
-                     f"{1e6 * rest['ours'] / cli.steps:11.1f} | {rest['cleanrl']:9.2f} "
-                     f"{1e6 * rest['cleanrl'] / cli.steps:12.1f}")
-        lines.append(f"{'whole run (profiled)':<60} | {totals['ours']:8.2f} {1e6 * totals['ours'] / cli.steps:11.1f} "
-                     f"| {totals['cleanrl']:9.2f} {1e6 * totals['cleanrl'] / cli.steps:12.1f}")
+        lines.append(
+            f"{'the rest (start-up, the loop itself, ...)':<60} | {rest['ours']:8.2f} "
+            f"{1e6 * rest['ours'] / cli.steps:11.1f} | {rest['cleanrl']:9.2f} "
+            f"{1e6 * rest['cleanrl'] / cli.steps:12.1f}"
+        )
+        lines.append(
+            f"{'whole run (profiled)':<60} | {totals['ours']:8.2f} {1e6 * totals['ours'] / cli.steps:11.1f} "
+            f"| {totals['cleanrl']:9.2f} {1e6 * totals['cleanrl'] / cli.steps:12.1f}"
+        )
         for program, stats in profiles.items():
             lines += ["", f"{program}: the 20 functions of most own time (tottime s, calls, function)"]
             top = sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:20]

@@ -22,6 +22,7 @@ FILE` submits it again), each task's log beside it. --wait blocks until the arra
 which runs completed and which failed; without it the job id is printed and the runner returns:
 run the same command again later to see the state and resubmit what is left.
 """
+
 import argparse
 import glob
 import os
@@ -106,8 +107,10 @@ def slurm(jobs, opts) -> int:
     """Submits the runs not yet complete as one job array; with --wait, reports on them when it ends."""
     sbatch = shutil.which("sbatch")
     if sbatch is None:
-        fail("--backend slurm needs Slurm's sbatch, which is not on PATH: run this where you submit jobs "
-             "(a cluster's login node), or use --backend local.")
+        fail(
+            "--backend slurm needs Slurm's sbatch, which is not on PATH: run this where you submit jobs "
+            "(a cluster's login node), or use --backend local."
+        )
     todo = [i for i, job in enumerate(jobs) if not complete(job, opts)]
     if not todo:
         print(f"all {len(jobs)} runs are complete in {os.path.join(opts.root, 'runs')}: nothing to submit")
@@ -115,23 +118,45 @@ def slurm(jobs, opts) -> int:
     folder = os.path.join(opts.root, "runs", "slurm")
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, time.strftime("grid-%Y%m%d-%H%M%S.sbatch"))
-    grid = ["--scripts", *opts.scripts, "--envs", *opts.envs, "--seeds", *map(str, opts.seeds),
-            f"--flags={opts.flags}", "--threads", str(opts.threads), "--root", opts.root]
-    options = ["--job-name=dqn-grid", f"--array={','.join(map(str, todo))}", f"--cpus-per-task={opts.threads}",
-               f"--output={folder}/%A_%a.log", f"--chdir={opts.root}"]
+    grid = [
+        "--scripts",
+        *opts.scripts,
+        "--envs",
+        *opts.envs,
+        "--seeds",
+        *map(str, opts.seeds),
+        f"--flags={opts.flags}",
+        "--threads",
+        str(opts.threads),
+        "--root",
+        opts.root,
+    ]
+    options = [
+        "--job-name=dqn-grid",
+        f"--array={','.join(map(str, todo))}",
+        f"--cpus-per-task={opts.threads}",
+        f"--output={folder}/%A_%a.log",
+        f"--chdir={opts.root}",
+    ]
     options += [f"--{name}={getattr(opts, name)}" for name in ("partition", "time", "mem") if getattr(opts, name)]
     with open(path, "w") as f:
-        f.write("#!/bin/bash\n# Written by benchmark/run_grid.py --backend slurm: one array task a run of the grid below.\n"
-                "# Task i does for run i what the local backend does: skips it if complete, resumes it from its\n"
-                "# checkpoint, else runs it. So `sbatch THIS_FILE` again finishes what is left.\n")
+        f.write(
+            "#!/bin/bash\n# Written by benchmark/run_grid.py --backend slurm: one array task a run of the grid below.\n"
+            "# Task i does for run i what the local backend does: skips it if complete, resumes it from its\n"
+            "# checkpoint, else runs it. So `sbatch THIS_FILE` again finishes what is left.\n"
+        )
         f.writelines(f"#   task {i}: {script} {env_id} seed {seed}\n" for i, (script, env_id, seed) in enumerate(jobs))
         f.writelines(f"#SBATCH {option}\n" for option in options)
         if opts.sbatch_args:
             f.write(f"#SBATCH {opts.sbatch_args}\n")
         f.write(f"export OMP_NUM_THREADS={opts.threads}\n")
         f.write(shlex.join([sys.executable, os.path.abspath(__file__), *grid]) + ' --task "$SLURM_ARRAY_TASK_ID"\n')
-    proc = subprocess.Popen([sbatch, "--parsable", *(["--wait"] if opts.wait else []), path],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sbatch, "--parsable", *(["--wait"] if opts.wait else []), path],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     job_id = proc.stdout.readline().strip().split(";")[0]
     if not job_id:
         error = [line.removeprefix("sbatch: error: ") for line in proc.stderr.read().strip().splitlines()]
@@ -139,17 +164,23 @@ def slurm(jobs, opts) -> int:
     others = f" (the other {len(jobs) - len(todo)} are complete)" if len(todo) < len(jobs) else ""
     print(f"submitted job array {job_id}: {len(todo)} of {len(jobs)} runs{others}; batch script {path}", flush=True)
     if not opts.wait:
-        print(f"`squeue -j {job_id}` shows its tasks; run this command again to see which runs completed and to "
-              f"resubmit the others.")
+        print(
+            f"`squeue -j {job_id}` shows its tasks; run this command again to see which runs completed and to "
+            f"resubmit the others."
+        )
         return 0
     proc.wait()
     failed = [i for i in todo if not complete(jobs[i], opts)]
-    print(f"job array {job_id} ended: {len(todo) - len(failed)} of {len(todo)} submitted runs complete "
-          f"({len(jobs) - len(failed)} of {len(jobs)} in the grid)")
+    print(
+        f"job array {job_id} ended: {len(todo) - len(failed)} of {len(todo)} submitted runs complete "
+        f"({len(jobs) - len(failed)} of {len(jobs)} in the grid)"
+    )
     for i in failed:
         script, env_id, seed = jobs[i]
-        print(f"  FAILED: {script} {env_id} seed {seed}: task log {folder}/{job_id}_{i}.log, run log "
-              f"{run_log(opts.root, env_id, exp_name(opts, script), seed)}")
+        print(
+            f"  FAILED: {script} {env_id} seed {seed}: task log {folder}/{job_id}_{i}.log, run log "
+            f"{run_log(opts.root, env_id, exp_name(opts, script), seed)}"
+        )
     return 1 if failed else 0
 
 

@@ -8,13 +8,20 @@ depend only on the algorithm (returns, lengths, losses, Q-values, ε), how many 
 and whether they are identical, else the first step where they differ. Wall-clock tags (SPS) are
 left out. Exits 1 if any compared tag differs.
 """
+
 import os
 import sys
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-TAGS = ("charts/episodic_return", "charts/episodic_length", "charts/epsilon", "losses/td_loss", "losses/q_values",
-        "eval/episodic_return")
+TAGS = (
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/epsilon",
+    "losses/td_loss",
+    "losses/q_values",
+    "eval/episodic_return",
+)
 
 
 def scalars(run_dir: str) -> dict:
@@ -40,8 +47,10 @@ def main():
             continue
         differ = True
         first = next((i for i, (x, y) in enumerate(zip(xs, ys)) if x != y), min(len(xs), len(ys)))
-        print(f"{tag}: DIFFERENT ({len(xs)} and {len(ys)} values; first difference at value {first}: "
-              f"{xs[first] if first < len(xs) else '-'} against {ys[first] if first < len(ys) else '-'})")
+        print(
+            f"{tag}: DIFFERENT ({len(xs)} and {len(ys)} values; first difference at value {first}: "
+            f"{xs[first] if first < len(xs) else '-'} against {ys[first] if first < len(ys) else '-'})"
+        )
     sys.exit(1 if differ else 0)
 
 

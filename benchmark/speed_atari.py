@@ -10,6 +10,7 @@ are timed: SPS before learning starts (acting and storing only) and once it has 
 process fills a default-size (1M) replay memory completely and reports its peak RSS with the networks
 and optimizer: what a default 10M-step run holds at most. Run on an otherwise idle machine.
 """
+
 import argparse
 import glob
 import os
@@ -56,8 +57,18 @@ def phase_sps(run_dir: str, learning_starts: int):
 
 
 def run_config(flags: list[str], opts, work: str):
-    cmd = [sys.executable, os.path.join(ROOT, "dqn_atari.py"), "--no-cuda", "--total-timesteps", str(opts.steps),
-           "--learning-starts", str(opts.learning_starts), "--buffer-size", str(opts.buffer_size), *flags]
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "dqn_atari.py"),
+        "--no-cuda",
+        "--total-timesteps",
+        str(opts.steps),
+        "--learning-starts",
+        str(opts.learning_starts),
+        "--buffer-size",
+        str(opts.buffer_size),
+        *flags,
+    ]
     os.makedirs(work, exist_ok=True)
     proc = subprocess.Popen(cmd, cwd=work, stdout=subprocess.DEVNULL)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -69,8 +80,12 @@ def run_config(flags: list[str], opts, work: str):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", action="append", help="extra flags of one configuration, as --config='--bf16' "
-                        "(repeatable; default: fp32 and --bf16, with torch's default threads and with one)")
+    parser.add_argument(
+        "--config",
+        action="append",
+        help="extra flags of one configuration, as --config='--bf16' "
+        "(repeatable; default: fp32 and --bf16, with torch's default threads and with one)",
+    )
     parser.add_argument("--steps", type=int, default=8000)
     parser.add_argument("--learning-starts", type=int, default=3000)
     parser.add_argument("--buffer-size", type=int, default=100000)
@@ -82,15 +97,21 @@ def main():
     print(f"torch {torch.__version__}, {machine()}", flush=True)
     if not opts.memory_only:
         for i, config in enumerate(opts.configs):
-            before, after, rss = run_config(shlex.split(config), opts, os.path.join(ROOT, "benchmark", "results", "work",
-                                                                                    "speed_atari", str(i)))
-            print(f"dqn_atari.py {config or '(defaults)':<26} SPS before learning {before:6.0f} | "
-                  f"once learning {after:6.1f} | peak RSS {rss:.2f} GB (buffer {opts.buffer_size:,})", flush=True)
+            before, after, rss = run_config(
+                shlex.split(config), opts, os.path.join(ROOT, "benchmark", "results", "work", "speed_atari", str(i))
+            )
+            print(
+                f"dqn_atari.py {config or '(defaults)':<26} SPS before learning {before:6.0f} | "
+                f"once learning {after:6.1f} | peak RSS {rss:.2f} GB (buffer {opts.buffer_size:,})",
+                flush=True,
+            )
     start = time.time()
     out = subprocess.run([sys.executable, "-c", FILL.format(root=ROOT)], capture_output=True, text=True, check=True)
     rss, frames, _ = out.stdout.split()
-    print(f"full default replay memory (1,000,000 transitions): frames {frames} GB, process peak RSS {rss} GB "
-          f"(filled in {time.time() - start:.0f} s)")
+    print(
+        f"full default replay memory (1,000,000 transitions): frames {frames} GB, process peak RSS {rss} GB "
+        f"(filled in {time.time() - start:.0f} s)"
+    )
 
 
 if __name__ == "__main__":

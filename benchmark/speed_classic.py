@@ -9,6 +9,7 @@ episodes (read back from the run's TensorBoard events), then the mean over seeds
 under benchmark/results/work/speed_classic/ (git ignores it). Run it on an otherwise idle machine:
 the figures are wall-clock.
 """
+
 import argparse
 import glob
 import os
@@ -40,8 +41,18 @@ def main():
     work = os.path.join(ROOT, "benchmark", "results", "work", "speed_classic")
     os.makedirs(work, exist_ok=True)
     # start-up (imports, env and network set-up, Adam's first call): a 1,000-step run without learning
-    cmd = [sys.executable, os.path.join(ROOT, opts.script), "--total-timesteps", "1000", "--learning-starts", "1000",
-           "--checkpoint-frequency", "0", "--no-cuda", *opts.extra]
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, opts.script),
+        "--total-timesteps",
+        "1000",
+        "--learning-starts",
+        "1000",
+        "--checkpoint-frequency",
+        "0",
+        "--no-cuda",
+        *opts.extra,
+    ]
     start = time.perf_counter()
     subprocess.run(cmd, cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)
     print(f"{opts.script} start-up and 1,000 steps: {time.perf_counter() - start:.1f} s", flush=True)
@@ -56,11 +67,16 @@ def main():
         steps = acc.Scalars("charts/SPS")[-1].step
         returns = last_returns(run_dir)
         results.append((wall, steps / wall, sum(returns) / len(returns)))
-        print(f"{opts.script} seed {seed}: {wall:6.1f} s wall, {steps / wall:6,.0f} SPS (incl. start-up), "
-              f"mean return of the last 20 episodes {results[-1][2]:.2f}", flush=True)
+        print(
+            f"{opts.script} seed {seed}: {wall:6.1f} s wall, {steps / wall:6,.0f} SPS (incl. start-up), "
+            f"mean return of the last 20 episodes {results[-1][2]:.2f}",
+            flush=True,
+        )
     n = len(results)
-    print(f"{opts.script} mean over {n} seeds: {sum(r[0] for r in results) / n:.1f} s, "
-          f"{sum(r[1] for r in results) / n:,.0f} SPS, last-20 return {sum(r[2] for r in results) / n:.2f}")
+    print(
+        f"{opts.script} mean over {n} seeds: {sum(r[0] for r in results) / n:.1f} s, "
+        f"{sum(r[1] for r in results) / n:,.0f} SPS, last-20 return {sum(r[2] for r in results) / n:.2f}"
+    )
 
 
 if __name__ == "__main__":

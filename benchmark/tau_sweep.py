@@ -9,6 +9,7 @@ last 20 training episodes, read from its TensorBoard events, and its wall time) 
 benchmark/results/tau_sweep.csv, so an interrupted sweep resumes where it stopped and a rerun skips the
 runs already there. Prints a markdown table: mean ± std over seeds.
 """
+
 import argparse
 import csv
 import glob
@@ -33,7 +34,9 @@ def key(row):
 
 def run(job, opts, done):
     script, tau, env_id, seed = job
-    row = dict(script=script, env_id=env_id, seed=seed, tau="" if tau is None else tau, total_timesteps=opts.total_timesteps)
+    row = dict(
+        script=script, env_id=env_id, seed=seed, tau="" if tau is None else tau, total_timesteps=opts.total_timesteps
+    )
     if key(row) in done:
         return done[key(row)]
     name = f"{env_id}__{script[:-3]}__tau{row['tau'] or '-'}__{seed}__{opts.total_timesteps}"
@@ -42,8 +45,13 @@ def run(job, opts, done):
     flags = ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(opts.total_timesteps), "--no-cuda"]
     flags += ["--tau", str(tau)] if tau is not None else []
     start = time.time()
-    subprocess.run([sys.executable, os.path.join(ROOT, script), *flags], cwd=work, env=dict(os.environ, OMP_NUM_THREADS="1"),
-                   check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, os.path.join(ROOT, script), *flags],
+        cwd=work,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     (run_dir,) = glob.glob(os.path.join(work, "runs", "*"))
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
@@ -77,14 +85,20 @@ def main():
     jobs += [("dqn.py", None, env_id, seed) for env_id in opts.envs for seed in opts.seeds]
     with ThreadPoolExecutor(opts.workers) as pool:
         results = list(pool.map(lambda job: run(job, opts, done), jobs))
-    print(f"\n| τ ({opts.total_timesteps:,} steps, seeds {' '.join(map(str, opts.seeds))}) | "
-          + " | ".join(opts.envs) + " |")
+    print(
+        f"\n| τ ({opts.total_timesteps:,} steps, seeds {' '.join(map(str, opts.seeds))}) | "
+        + " | ".join(opts.envs)
+        + " |"
+    )
     print("|---" * (len(opts.envs) + 1) + "|")
     for script, tau in [("dqn_polyak.py", str(tau)) for tau in opts.taus] + [("dqn.py", "")]:
         cells = []
         for env_id in opts.envs:
-            values = [float(r["last20_return"]) for r in results
-                      if r["script"] == script and str(r["tau"]) == tau and r["env_id"] == env_id]
+            values = [
+                float(r["last20_return"])
+                for r in results
+                if r["script"] == script and str(r["tau"]) == tau and r["env_id"] == env_id
+            ]
             cells.append(f"{np.mean(values):.2f} ± {np.std(values):.2f}")
         print(f"| {tau or 'dqn.py (hard copy every 500 steps)'} | " + " | ".join(cells) + " |")
 

@@ -8,6 +8,7 @@ numpy) with random actions, and prints environment steps per second (vector step
 both, side by side. Only the environments are timed: no network, no learning. Run it on an
 otherwise idle machine.
 """
+
 import argparse
 import os
 import sys
@@ -17,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import dqn  # noqa: E402
+import dqn
 
 
 def env_steps_per_second(vector_class, env_id: str, num_envs: int, steps: int) -> float:
@@ -47,7 +48,10 @@ def main():
         for num_envs in opts.num_envs:
             sync = env_steps_per_second(gym.vector.SyncVectorEnv, env_id, num_envs, opts.steps)
             async_ = env_steps_per_second(gym.vector.AsyncVectorEnv, env_id, num_envs, opts.steps)
-            print(f"{env_id:<16} {num_envs:>8} {sync:>14,.0f} {async_:>15,.0f}   async/sync {async_ / sync:.2f}", flush=True)
+            print(
+                f"{env_id:<16} {num_envs:>8} {sync:>14,.0f} {async_:>15,.0f}   async/sync {async_ / sync:.2f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """What the tests share: running a script as a user does, reading its TensorBoard logs back."""
+
 import glob
 import os
 import subprocess
@@ -14,8 +15,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def run_script(script: str, *flags: str, cwd, timeout: float = 600, check: bool = True):
     """`python SCRIPT FLAGS...` in `cwd` on the CPU with one thread; returns the CompletedProcess."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(ROOT, script), "--no-cuda", *flags],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     if check:
         assert proc.returncode == 0, f"{script} {' '.join(flags)} failed:\n{proc.stdout}\n{proc.stderr}"
     return proc

@@ -1,4 +1,5 @@
 """dqn_atari.py: the preprocessing pipeline, the frame-once replay memory, the memory check, whole runs."""
+
 import os
 
 import gymnasium as gym
@@ -87,7 +88,8 @@ class PixelEnv(gym.Env):
 @pytest.mark.parametrize("num_envs", [1, 3])
 def test_replay_rebuilds_exactly_the_stacks_the_agent_saw(num_envs):
     make = lambda: gym.wrappers.FrameStackObservation(
-        dqn_atari.EpisodicLife(gym.wrappers.TimeLimit(PixelEnv(), 12)), dqn_atari.STACK)
+        dqn_atari.EpisodicLife(gym.wrappers.TimeLimit(PixelEnv(), 12)), dqn_atari.STACK
+    )
     envs = gym.vector.SyncVectorEnv([make for _ in range(num_envs)])
     buffer = dqn_atari.ReplayBuffer(40 * num_envs, num_envs, torch.device("cpu"))  # wraps ~10 times in 400 steps
     rng = np.random.default_rng(0)
@@ -109,7 +111,7 @@ def test_replay_rebuilds_exactly_the_stacks_the_agent_saw(num_envs):
         autoreset = terminations | truncations
         obs = next_obs
         if step % 50 == 49:
-            window = [h[-buffer.capacity:] for h in history]  # what the ring still holds, per env
+            window = [h[-buffer.capacity :] for h in history]  # what the ring still holds, per env
             expected = {key for w in window for j, (key, t) in enumerate(w) if key and j >= min(t, dqn_atari.STACK)}
             s, a, r, s2, d = (x.numpy() for x in buffer.sample(40 * len(expected), rng))
             seen = set()
@@ -136,7 +138,6 @@ def _game_length(frame):
     return 5 + (7 * game + 3 * uid) % 11
 
 
-
 # ---------------------------------------------------------------- checks before anything is allocated
 def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -148,17 +149,20 @@ def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
     assert "lower --buffer-size" in text and not os.path.exists(tmp_path / "runs")
 
 
-@pytest.mark.parametrize("flags,message", [
-    (["--env-id", "CartPole-v1"], "CartPole-v1 is not an Atari game: use dqn.py"),
-    (["--env-id", "ALE/Breakou-v5"], "unknown Atari environment id 'ALE/Breakou-v5'"),
-    (["--learning-starts", "8"], "--learning-starts (8) must be at least --batch-size (32)"),
-    (["--eval-only", "--model-path", "missing.pt"], "--model-path missing.pt does not exist"),
-    (["--learning-rate", "nan"], "--learning-rate must be a positive number"),
-    (["--seed", "-3"], "--seed must be in [0, 2**32 - 1]"),
-    (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
-    (["--batch-size", "64", "--buffer-size", "32"], "--batch-size (64) must not exceed --buffer-size (32)"),
-    (["--eval-only"], "--eval-only needs --model-path"),
-])
+@pytest.mark.parametrize(
+    "flags,message",
+    [
+        (["--env-id", "CartPole-v1"], "CartPole-v1 is not an Atari game: use dqn.py"),
+        (["--env-id", "ALE/Breakou-v5"], "unknown Atari environment id 'ALE/Breakou-v5'"),
+        (["--learning-starts", "8"], "--learning-starts (8) must be at least --batch-size (32)"),
+        (["--eval-only", "--model-path", "missing.pt"], "--model-path missing.pt does not exist"),
+        (["--learning-rate", "nan"], "--learning-rate must be a positive number"),
+        (["--seed", "-3"], "--seed must be in [0, 2**32 - 1]"),
+        (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
+        (["--batch-size", "64", "--buffer-size", "32"], "--batch-size (64) must not exceed --buffer-size (32)"),
+        (["--eval-only"], "--eval-only needs --model-path"),
+    ],
+)
 def test_bad_input_is_one_clear_sentence(flags, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exit_info:
@@ -177,18 +181,31 @@ def test_a_classic_control_model_is_refused(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------- whole runs
-TINY = ["--total-timesteps", "400", "--learning-starts", "200", "--buffer-size", "1000", "--train-frequency", "4",
-        "--target-network-frequency", "100"]
+TINY = [
+    "--total-timesteps",
+    "400",
+    "--learning-starts",
+    "200",
+    "--buffer-size",
+    "1000",
+    "--train-frequency",
+    "4",
+    "--target-network-frequency",
+    "100",
+]
 
 
 @pytest.mark.parametrize("num_envs", [1, 2])
 def test_smoke_run_save_and_eval(num_envs, tmp_path):
-    proc = run_script("dqn_atari.py", *TINY, "--num-envs", str(num_envs), "--save-model", "--eval-episodes", "1",
-                      cwd=tmp_path)
+    proc = run_script(
+        "dqn_atari.py", *TINY, "--num-envs", str(num_envs), "--save-model", "--eval-episodes", "1", cwd=tmp_path
+    )
     (run_dir,) = run_dirs(tmp_path)
     logged = scalars(run_dir)
     assert [s for s, _ in logged["charts/SPS"]] == [100, 200, 300, 400]
-    assert [s for s, _ in logged["losses/td_loss"]] == [300, 400] and all(np.isfinite(v) for _, v in logged["losses/td_loss"])
+    assert [s for s, _ in logged["losses/td_loss"]] == [300, 400] and all(
+        np.isfinite(v) for _, v in logged["losses/td_loss"]
+    )
     assert len(logged["eval/episodic_return"]) == 1
     saved = torch.load(os.path.join(run_dir, "dqn_atari.pt"), weights_only=True)
     assert saved["network"] == "nature_cnn" and saved["args"]["num_envs"] == num_envs
@@ -208,7 +225,8 @@ def test_bf16_and_video(tmp_path):
     assert len(bf16) == 2 and all(np.isfinite(bf16)) and bf16 != fp32
     videos = [os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "bf16" / "videos") for f in fs]
     assert videos and all(f.endswith(".mp4") and os.path.getsize(f) > 1000 for f in videos)
-    proc = run_script("dqn_atari.py", "--resume", run_dir, "--total-timesteps", "500", "--no-bf16",
-                      cwd=tmp_path / "bf16")
+    proc = run_script(
+        "dqn_atari.py", "--resume", run_dir, "--total-timesteps", "500", "--no-bf16", cwd=tmp_path / "bf16"
+    )
     assert "resumed at step 400" in proc.stdout
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["args"]["bf16"] is False

@@ -1,6 +1,8 @@
 """dqn.py and dqn_polyak.py: the parts (replay at episode ends, schedules, target update, input checks)
 and whole runs as a user makes them (smoke, save/eval, determinism)."""
+
 import importlib
+import importlib.util
 import os
 import re
 
@@ -32,17 +34,34 @@ def parse(script, *flags):
 def test_replay_holds_exactly_the_real_transitions(script, num_envs, buffer_size, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     iterations = 60
-    mod, args = parse(script, "--env-id", "CountingEnv-v0", "--num-envs", str(num_envs), "--seed", "7",
-                      "--total-timesteps", str(iterations * num_envs), "--buffer-size", str(buffer_size),
-                      "--batch-size", "8", "--learning-starts", "100000", "--no-cuda")
+    mod, args = parse(
+        script,
+        "--env-id",
+        "CountingEnv-v0",
+        "--num-envs",
+        str(num_envs),
+        "--seed",
+        "7",
+        "--total-timesteps",
+        str(iterations * num_envs),
+        "--buffer-size",
+        str(buffer_size),
+        "--batch-size",
+        "8",
+        "--learning-starts",
+        "100000",
+        "--no-cuda",
+    )
     buffer = mod.main(args)["replay_buffer"]
     expected = CountingEnv.expected_transitions(7, num_envs, iterations)
     # the test env must exercise both ends of an episode, on every sub-env
     assert any(done == 1.0 for *_, done in expected) and any(nxt[2] == 5 and not done for _, _, nxt, done in expected)
     kept = expected[-buffer_size:]
     order = (np.arange(buffer.count) + (buffer.pos if buffer.count == buffer.capacity else 0)) % buffer.capacity
-    stored = [(tuple(buffer.obs[i].astype(int)), buffer.rewards[i], tuple(buffer.next_obs[i].astype(int)),
-               buffer.dones[i]) for i in order]
+    stored = [
+        (tuple(buffer.obs[i].astype(int)), buffer.rewards[i], tuple(buffer.next_obs[i].astype(int)), buffer.dones[i])
+        for i in order
+    ]
     assert buffer.count == len(kept)
     assert stored == kept  # same transitions, same order: none lost, none duplicated, none across an episode end
     # and the two rules spelled out: a truncation keeps its real last observation and bootstraps
@@ -63,8 +82,14 @@ def test_replay_sample_shapes_and_range(script):
     mod = module(script)
     buffer = mod.ReplayBuffer(10, (2,), torch.device("cpu"))
     for i in range(14):  # wraps: holds i = 4..13
-        buffer.add(np.full((1, 2), i, np.float32), np.array([i % 2]), np.array([i], np.float32),
-                   np.full((1, 2), i + 1, np.float32), np.array([0.0], np.float32), np.array([False]))
+        buffer.add(
+            np.full((1, 2), i, np.float32),
+            np.array([i % 2]),
+            np.array([i], np.float32),
+            np.full((1, 2), i + 1, np.float32),
+            np.array([0.0], np.float32),
+            np.array([False]),
+        )
     obs, actions, rewards, next_obs, dones = buffer.sample(500, np.random.default_rng(0))
     assert obs.shape == (500, 2) and actions.dtype == torch.int64 and rewards.shape == (500,)
     assert set(rewards.tolist()) == set(range(4, 14))
@@ -80,9 +105,10 @@ def test_linear_schedule(script):
 @pytest.mark.parametrize("script_name", [*SCRIPTS, "dqn_atari.py"])
 def test_progress_line_eta_counts_hours_past_a_day(script_name, capsys):
     mod = module(script_name)
-    args = mod.Args(total_timesteps=10_000_000)
-    start = (mod.time.time() - 100.0, 0)  # 1,000 steps in 100 s: 10 SPS, 9,999,000 steps left = 277 h 45 min
-    mod.log_step(None, args, 1000, start, [])
+    logger = mod.Logger(mod.Args(total_timesteps=10_000_000), "run")
+    logger.start_time = mod.time.time() - 100.0  # 1,000 steps in 100 s: 10 SPS, 9,999,000 steps left = 277 h 45 min
+    logger.start_step = 0
+    logger.progress(1000, final=True)
     eta = capsys.readouterr().out.split("ETA ")[1].strip()
     hours, minutes, seconds = map(int, eta.split(":"))
     assert hours == 277 and minutes == 45 and 0 <= 60 * minutes + seconds - 45 * 60 <= 5  # a few ms of clock
@@ -99,48 +125,44 @@ def test_frequencies_count_environment_steps(script, num_envs):
 
 @pytest.mark.parametrize("tau", [1.0, 0.0, 0.3])
 def test_update_target_is_the_polyak_formula(script, tau):
-    update_target = module(script).update_target
+    mod = module(script)
     torch.manual_seed(0)
-    make = lambda: torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 2))
-    online, target = make(), make()
-    online(torch.randn(8, 3))  # gives batch norm's running statistics (buffers) values of their own
+    online, target = mod.QNetwork(3, 2, (4, 5)), mod.QNetwork(3, 2, (4, 5))
     before = {k: v.clone() for k, v in target.state_dict().items()}
-    update_target(target, online, tau)
+    assert not any(torch.equal(v, online.state_dict()[k]) for k, v in before.items())
+    mod.update_target(target, online, tau)
     for name, value in target.state_dict().items():
-        if name.endswith("num_batches_tracked"):
-            assert value == online.state_dict()[name]
-        elif tau == 1.0:
+        if tau == 1.0:
             assert torch.equal(value, online.state_dict()[name])  # bit-exact copy
         else:
             assert torch.allclose(value, tau * online.state_dict()[name] + (1 - tau) * before[name])
 
 
-def test_numpy_acting_follows_the_network(script):
-    """The CPU acting path (numpy over cached views of the weights) picks the torch forward's argmax
-    after optimizer steps, a load_state_dict, and parameters replaced outright."""
-    mod = module(script)
+@pytest.mark.parametrize("script_name", [*SCRIPTS, "dqn_atari.py"])
+def test_acting_follows_a_change_to_the_networks_forward(script_name):
+    """A learner who changes QNetwork.forward changes how the agent acts: select_actions goes through the forward,
+    not through a copy of the network. Here the change turns every Q-value around, so the greedy action becomes
+    the argmin of the unchanged network's values."""
+    spec = importlib.util.spec_from_file_location("changed", os.path.join(os.path.dirname(__file__), "..", script_name))
+    changed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(changed)  # a copy of the script, changed below without touching the imported one
     torch.manual_seed(0)
-    net, other = mod.QNetwork(4, 3, (16, 8)), mod.QNetwork(4, 3, (16, 8))
-    optimizer = torch.optim.Adam(net.parameters(), lr=0.1)
-    obs = np.random.default_rng(0).standard_normal((256, 4)).astype(np.float32)
-
-    def torch_argmax():
-        with torch.no_grad():
-            return net(torch.from_numpy(obs)).argmax(dim=1).numpy()
-
-    seen = []
-    for _ in range(5):  # each step moves the weights in place: the views must see it
-        assert np.array_equal(net.greedy_actions(obs), torch_argmax())
-        seen.append(net.greedy_actions(obs))
-        loss = -net(torch.from_numpy(obs))[:, 0].mean()  # pushes every action towards 0
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    assert len({a.tobytes() for a in seen}) > 1  # the actions did change, so a stale view would have shown
-    net.load_state_dict(other.state_dict())
-    assert np.array_equal(net.greedy_actions(obs), torch_argmax())
-    net.load_state_dict({k: v.clone() + 1.0 for k, v in other.state_dict().items()}, assign=True)
-    assert np.array_equal(net.greedy_actions(obs), torch_argmax())
+    if script_name == "dqn_atari.py":
+        net = changed.QNetwork(6)
+        obs = np.random.default_rng(0).integers(0, 256, (16, 4, 84, 84), dtype=np.uint8)
+        tensor = torch.from_numpy(obs)
+    else:
+        net = changed.QNetwork(4, 3, (16, 8))
+        obs = np.random.default_rng(0).standard_normal((64, 4)).astype(np.float32)
+        tensor = torch.from_numpy(obs)
+    with torch.no_grad():
+        q_values = net(tensor)
+    rng = np.random.default_rng(0)
+    assert np.array_equal(changed.select_actions(net, obs, 0.0, q_values.shape[1], rng), q_values.argmax(1).numpy())
+    original = changed.QNetwork.forward
+    changed.QNetwork.forward = lambda self, x: -original(self, x)  # e.g. a learner's new head
+    acted = changed.select_actions(net, obs, 0.0, q_values.shape[1], rng)
+    assert np.array_equal(acted, q_values.argmin(1).numpy()) and not np.array_equal(acted, q_values.argmax(1).numpy())
 
 
 # ---------------------------------------------------------------- bad input: one sentence, no traceback
@@ -185,8 +207,11 @@ def test_bad_model_files_are_refused(script, tmp_path, monkeypatch):
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
     torch.save({"script": "dqn_atari.py", "network": "nature_cnn", "args": {}, "q_network": {}}, tmp_path / "atari.pt")
     mod = module(script)
-    for name, message in [("garbage.pt", "not a readable model file"), ("other.pt", f"not a model saved by {script}"),
-                          ("atari.pt", "saved by dqn_atari.py")]:
+    for name, message in [
+        ("garbage.pt", "not a readable model file"),
+        ("other.pt", f"not a model saved by {script}"),
+        ("atari.pt", "saved by dqn_atari.py"),
+    ]:
         with pytest.raises(SystemExit) as exit_info:
             mod.main(mod.parse_args(["--eval-only", "--model-path", name]))
         assert message in str(exit_info.value.code)
@@ -195,8 +220,10 @@ def test_bad_model_files_are_refused(script, tmp_path, monkeypatch):
 def test_bad_input_from_the_shell_exits_non_zero_without_traceback(script, tmp_path):
     proc = run_script(script, "--env-id", "Pendulum-v1", cwd=tmp_path, check=False)
     assert proc.returncode == 1
-    assert proc.stderr.strip() == (f"{script}: error: Pendulum-v1 has the action space Box(-2.0, 2.0, (1,), float32); "
-                                   "DQN needs discrete actions (Discrete, starting at 0).")
+    assert proc.stderr.strip() == (
+        f"{script}: error: Pendulum-v1 has the action space Box(-2.0, 2.0, (1,), float32); "
+        "DQN needs discrete actions (Discrete, starting at 0)."
+    )
 
 
 # ---------------------------------------------------------------- whole runs
@@ -212,8 +239,14 @@ def test_smoke_run_logs_cleanrl_tags(script, num_envs, tmp_path):
     (run_dir,) = run_dirs(tmp_path)
     assert os.path.basename(run_dir).startswith("CartPole-v1__smoke__1__")
     logged = scalars(run_dir)
-    for tag in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/epsilon",
-                "losses/td_loss", "losses/q_values"):
+    for tag in (
+        "charts/episodic_return",
+        "charts/episodic_length",
+        "charts/SPS",
+        "charts/epsilon",
+        "losses/td_loss",
+        "losses/q_values",
+    ):
         assert logged[tag] and all(np.isfinite(v) for _, v in logged[tag]), tag
     assert [s for s, _ in logged["charts/SPS"]] == list(range(100, 601, 100))
     assert logged["losses/td_loss"][0][0] == 300  # the first log after learning starts at 200
@@ -227,8 +260,9 @@ def printed_returns(stdout):
 
 
 def test_save_model_then_eval_only(script, tmp_path):
-    proc = run_script(script, *short(script), "--save-model", "--eval-episodes", "3", "--exp-name", "saved",
-                      cwd=tmp_path)
+    proc = run_script(
+        script, *short(script), "--save-model", "--eval-episodes", "3", "--exp-name", "saved", cwd=tmp_path
+    )
     (run_dir,) = run_dirs(tmp_path)
     model_path = os.path.join(run_dir, "saved.pt")
     saved = torch.load(model_path, weights_only=True)
@@ -236,15 +270,16 @@ def test_save_model_then_eval_only(script, tmp_path):
     evals = scalars(run_dir)["eval/episodic_return"]
     assert [s for s, _ in evals] == [0, 1, 2] and [v for _, v in evals] == printed_returns(proc.stdout)
     # the saved model, evaluated on its own, plays the same episodes as the run's final evaluation did
-    proc = run_script(script, "--eval-only", "--model-path", model_path, "--eval-episodes", "2", "--capture-video",
-                      cwd=tmp_path)
+    proc = run_script(
+        script, "--eval-only", "--model-path", model_path, "--eval-episodes", "2", "--capture-video", cwd=tmp_path
+    )
     assert printed_returns(proc.stdout) == [v for _, v in evals][:2]
     videos = [os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "videos") for f in fs]
     assert videos and all(f.endswith(".mp4") and os.path.getsize(f) > 1000 for f in videos)
 
 
 def test_eval_only_plays_the_saved_weights(script, tmp_path, monkeypatch):
-    """FixedEpisodeEnv pays 1 for action 1: a model that prefers action 1 scores ~9 an episode, one that prefers 0 ~0."""
+    """FixedEpisodeEnv pays 1 for action 1: a model preferring action 1 scores ~9 an episode, one preferring 0 ~0."""
     monkeypatch.chdir(tmp_path)
     mod = module(script)
     means = {}
@@ -252,8 +287,15 @@ def test_eval_only_plays_the_saved_weights(script, tmp_path, monkeypatch):
         q_network = mod.QNetwork(2, 2, (16,))
         with torch.no_grad():
             q_network.layers[-1].bias[preferred] = 100.0
-        torch.save(dict(script=script, network=mod.NETWORK, args=vars(mod.Args(env_id="FixedEpisodeEnv-v0",
-                        hidden_sizes=(16,))), q_network=q_network.state_dict()), f"{preferred}.pt")
+        torch.save(
+            dict(
+                script=script,
+                network=mod.NETWORK,
+                args=vars(mod.Args(env_id="FixedEpisodeEnv-v0", hidden_sizes=(16,))),
+                q_network=q_network.state_dict(),
+            ),
+            f"{preferred}.pt",
+        )
         out = mod.main(mod.parse_args(["--eval-only", "--model-path", f"{preferred}.pt", "--eval-episodes", "5"]))
         means[preferred] = np.mean(out["eval_returns"])
     assert means[1] > 8 and means[0] < 1, means

@@ -1,6 +1,7 @@
 """Evaluation during training (--eval-frequency, --eval-epsilon, the best model) and Double DQN (--double-dqn),
 in all three scripts: the values each evaluation logs, computed by hand; training untouched by it; the TD target
 of both settings on networks whose online and target choices differ."""
+
 import importlib
 import os
 
@@ -12,8 +13,18 @@ from helpers import CountingEnv, run_dirs, run_script, scalars
 CLASSIC = ["dqn.py", "dqn_polyak.py"]  # listed, not globbed: a script that goes missing fails its tests
 SCRIPTS = [*CLASSIC, "dqn_atari.py"]
 CARTPOLE = ["--learning-starts", "500", "--batch-size", "32", "--train-frequency", "4"]
-ATARI = ["--total-timesteps", "400", "--learning-starts", "200", "--buffer-size", "1000", "--train-frequency", "4",
-         "--target-network-frequency", "100"]
+ATARI = [
+    "--total-timesteps",
+    "400",
+    "--learning-starts",
+    "200",
+    "--buffer-size",
+    "1000",
+    "--train-frequency",
+    "4",
+    "--target-network-frequency",
+    "100",
+]
 
 
 def module(script):
@@ -31,7 +42,7 @@ def constant_network(mod, script, values):
 
 def discounted(rewards, gamma):
     """G_t = Σ_k γ^k r_{t+k} for every t of one episode, written as the sum."""
-    return [sum(gamma ** k * r for k, r in enumerate(rewards[t:])) for t in range(len(rewards))]
+    return [sum(gamma**k * r for k, r in enumerate(rewards[t:])) for t in range(len(rewards))]
 
 
 # ---------------------------------------------------------------- what an evaluation measures
@@ -42,8 +53,20 @@ def test_evaluation_values_by_hand(script, tmp_path, monkeypatch):
     1/(1-γ) = 2 states left out."""
     monkeypatch.chdir(tmp_path)
     mod, gamma, seed, n = module(script), 0.5, 4, 6
-    args = mod.parse_args(["--env-id", "CountingEnv-v0", "--gamma", str(gamma), "--seed", str(seed),
-                           "--eval-episodes", str(n), "--eval-epsilon", "0"])
+    args = mod.parse_args(
+        [
+            "--env-id",
+            "CountingEnv-v0",
+            "--gamma",
+            str(gamma),
+            "--seed",
+            str(seed),
+            "--eval-episodes",
+            str(n),
+            "--eval-epsilon",
+            "0",
+        ]
+    )
     returns, means = mod.evaluate(constant_network(mod, script, [3.5, -1.0]), args, "test")
     uid = seed + 100  # the evaluation's environment is seeded apart from training's
     lengths, kept = [], []
@@ -66,13 +89,27 @@ def test_evaluation_values_by_hand(script, tmp_path, monkeypatch):
 def test_periodic_evaluation_steps_tags_and_best_model(script, num_envs, tmp_path):
     """Every --eval-frequency steps and at the end; CartPole's G is known from the episode's length; the best
     evaluation's network is saved, and --eval-only on it plays the same episode again."""
-    run_script(script, *CARTPOLE, "--total-timesteps", "3000", "--num-envs", str(num_envs), "--eval-frequency",
-               "1000", "--eval-episodes", "1", "--double-dqn", cwd=tmp_path)
+    run_script(
+        script,
+        *CARTPOLE,
+        "--total-timesteps",
+        "3000",
+        "--num-envs",
+        str(num_envs),
+        "--eval-frequency",
+        "1000",
+        "--eval-episodes",
+        "1",
+        "--double-dqn",
+        cwd=tmp_path,
+    )
     (run_dir,) = run_dirs(tmp_path)
     logged, gamma = scalars(run_dir), 0.99
     steps = {1: [1000, 2000, 3000], 3: [1002, 2001, 3000]}[num_envs]  # the first step past each multiple
-    evals = {tag: [v for s, v in logged[f"eval/{tag}"] if s in steps] for tag in
-             ("episodic_return", "episodic_length", "q_estimate", "discounted_return")}
+    evals = {
+        tag: [v for s, v in logged[f"eval/{tag}"] if s in steps]
+        for tag in ("episodic_return", "episodic_length", "q_estimate", "discounted_return")
+    }
     assert [s for s, _ in logged["eval/episodic_return"]] == steps
     assert evals["episodic_return"] == evals["episodic_length"]  # CartPole pays 1 a step
     for length, g in zip(evals["episodic_length"], evals["discounted_return"]):
@@ -85,8 +122,15 @@ def test_periodic_evaluation_steps_tags_and_best_model(script, num_envs, tmp_pat
     model = torch.load(os.path.join(run_dir, f"{script[:-3]}_best.pt"), weights_only=True)
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
     assert model["best"] == checkpoint["best"] == dict(value=best_value, step=best_step)
-    proc = run_script(script, "--eval-only", "--model-path", os.path.join(run_dir, f"{script[:-3]}_best.pt"),
-                      "--eval-episodes", "1", cwd=tmp_path)
+    proc = run_script(
+        script,
+        "--eval-only",
+        "--model-path",
+        os.path.join(run_dir, f"{script[:-3]}_best.pt"),
+        "--eval-episodes",
+        "1",
+        cwd=tmp_path,
+    )
     assert f"mean return {best_value:.2f} " in proc.stdout
 
 
@@ -124,8 +168,17 @@ def test_the_best_evaluation_survives_a_resume(script, tmp_path):
 
 def test_atari_smoke_with_both_flags(tmp_path):
     """An Atari evaluation is a whole game, scored unclipped: its return is the game's, its G the clipped one's."""
-    run_script("dqn_atari.py", *ATARI, "--eval-frequency", "200", "--eval-episodes", "1", "--double-dqn",
-               "--save-model", cwd=tmp_path)
+    run_script(
+        "dqn_atari.py",
+        *ATARI,
+        "--eval-frequency",
+        "200",
+        "--eval-episodes",
+        "1",
+        "--double-dqn",
+        "--save-model",
+        cwd=tmp_path,
+    )
     (run_dir,) = run_dirs(tmp_path)
     logged = scalars(run_dir)
     for tag in ("episodic_return", "episodic_length", "q_estimate", "discounted_return"):
@@ -163,10 +216,13 @@ def test_td_target_by_hand(script, double_dqn, monkeypatch):
 
 # ---------------------------------------------------------------- the flags
 @pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("flags,message", [
-    (["--eval-frequency", "-5"], "--eval-frequency must be 0 or more, got -5."),
-    (["--eval-epsilon", "1.5"], "--eval-epsilon must be in [0, 1], got 1.5."),
-])
+@pytest.mark.parametrize(
+    "flags,message",
+    [
+        (["--eval-frequency", "-5"], "--eval-frequency must be 0 or more, got -5."),
+        (["--eval-epsilon", "1.5"], "--eval-epsilon must be in [0, 1], got 1.5."),
+    ],
+)
 def test_bad_evaluation_flags(script, flags, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     mod = module(script)
@@ -189,4 +245,3 @@ def test_the_evaluation_may_change_on_a_resume_but_double_dqn_may_not(tmp_path):
     assert proc.returncode == 1 and "--double-dqn True differs from the checkpoint's False" in proc.stderr
     run_script("dqn.py", "--resume", run_dir, "--total-timesteps", "900", "--eval-frequency", "100", cwd=tmp_path)
     assert [s for s, _ in scalars(run_dir)["eval/episodic_return"]] == [300, 600, 700, 800, 900]
-

@@ -1,11 +1,10 @@
-"""Faults a user hits: names that break saving, two runs in one second, runs that would learn nothing, stale
-temporary files, an evaluation on the wrong environment, Ctrl-C while importing, unpinned packages; all three
-scripts."""
+"""Faults a user hits: names that break saving, two runs in one second, stale temporary files, an evaluation on
+the wrong environment, unpinned packages, a full disk; all three scripts."""
+
 import importlib
 import importlib.metadata
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -18,9 +17,11 @@ SCRIPTS = ["dqn.py", "dqn_polyak.py", "dqn_atari.py"]
 # the tests that run whole scripts take dqn.py for dqn_polyak.py too: their plumbing is the same text
 # (`diff dqn.py dqn_polyak.py` shows only the target update)
 RUNNING = ["dqn.py", "dqn_atari.py"]
-TINY = {"dqn.py": ["--total-timesteps", "300", "--learning-starts", "200", "--batch-size", "32"],
-        "dqn_polyak.py": ["--total-timesteps", "300", "--learning-starts", "200", "--batch-size", "32"],
-        "dqn_atari.py": ["--total-timesteps", "300", "--learning-starts", "200", "--buffer-size", "1000"]}
+TINY = {
+    "dqn.py": ["--total-timesteps", "300", "--learning-starts", "200", "--batch-size", "32"],
+    "dqn_polyak.py": ["--total-timesteps", "300", "--learning-starts", "200", "--batch-size", "32"],
+    "dqn_atari.py": ["--total-timesteps", "300", "--learning-starts", "200", "--buffer-size", "1000"],
+}
 
 
 def module(script):
@@ -52,23 +53,22 @@ def test_runs_started_in_the_same_second_get_their_own_directories(script, tmp_p
     for t in range(now, now + 20):
         os.makedirs(tmp_path / "runs" / f"{env_id}__same__1__{t}")
     cmd = [sys.executable, os.path.join(ROOT, script), "--no-cuda", *TINY[script], "--exp-name", "same"]
-    procs = [subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            cmd,
+            cwd=tmp_path,
+            env=dict(os.environ, OMP_NUM_THREADS="1"),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
     assert [p.wait(timeout=300) for p in procs] == [0, 0], [p.stderr.read() for p in procs]
     written = [d for d in run_dirs(tmp_path) if os.listdir(d)]
     assert len(written) == 2 and all(re.search(r"__\d+-\d+$", d) for d in written)
     for d in written:
         assert len([f for f in os.listdir(d) if f.startswith("events.out")]) == 1 and "checkpoint.pt" in os.listdir(d)
-
-
-@pytest.mark.parametrize("script", RUNNING)
-def test_a_run_that_would_learn_nothing_says_so(script, tmp_path):
-    flags = [f for f in TINY[script] if f not in ("--learning-starts", "200")]
-    proc = run_script(script, *flags, "--learning-starts", "1000", "--num-envs", "2", cwd=tmp_path)
-    assert (f"{script}: warning: --learning-starts 1000 is not below the run's last step 300 (--total-timesteps, "
-            "--num-envs): this run acts and fills the memory, and learns nothing.") in proc.stderr
-    proc = run_script(script, *TINY[script], cwd=tmp_path)  # one that learns: no warning
-    assert "warning" not in proc.stderr
 
 
 @pytest.mark.parametrize("script", RUNNING)
@@ -86,11 +86,14 @@ def test_a_resume_removes_a_checkpoint_write_left_half_done(script, tmp_path):
 def test_eval_only_refuses_another_environment_than_the_models(script, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     mod = module(script)
-    trained, other = ("BreakoutNoFrameskip-v4", "PongNoFrameskip-v4") if script == "dqn_atari.py" else \
-        ("CartPole-v1", "Acrobot-v1")
+    trained, other = (
+        ("BreakoutNoFrameskip-v4", "PongNoFrameskip-v4") if script == "dqn_atari.py" else ("CartPole-v1", "Acrobot-v1")
+    )
     network = mod.QNetwork(4) if script == "dqn_atari.py" else mod.QNetwork(4, 2, (120, 84))
-    torch.save(dict(script=script, network=mod.NETWORK, args=vars(mod.Args(env_id=trained)),
-                    q_network=network.state_dict()), "model.pt")
+    torch.save(
+        dict(script=script, network=mod.NETWORK, args=vars(mod.Args(env_id=trained)), q_network=network.state_dict()),
+        "model.pt",
+    )
     text = refusal(mod, ["--eval-only", "--model-path", "model.pt", "--env-id", other])
     assert f"--env-id {other} differs from the model's {trained}" in text
     assert mod.parse_args(["--eval-only", "--model-path", "model.pt"]).env_id == trained  # not typed: the model's
@@ -103,16 +106,6 @@ def test_the_suggested_buffer_size_can_be_pasted(script, tmp_path, monkeypatch):
     text = refusal(mod, ["--buffer-size", "100000000000"])
     suggested = re.search(r"\(e\.g\. --buffer-size (\S+)\)", text)[1]
     assert mod.parse_args(["--buffer-size", suggested]).buffer_size == int(suggested) > 0
-
-
-@pytest.mark.parametrize("script", RUNNING)
-def test_ctrl_c_while_importing_ends_without_a_traceback(script, tmp_path):
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--no-cuda"], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # torch, gymnasium and tensorboard take seconds to import
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == -signal.SIGINT and "Traceback" not in err and not out
 
 
 def test_requirements_pin_everything_they_pull_in():
@@ -144,6 +137,7 @@ def test_requirements_pin_everything_they_pull_in():
 
 def eval_marker(marker: str) -> bool:
     from packaging.markers import Marker  # packaging comes with the pinned requirements
+
     return Marker(marker).evaluate({"extra": ""})
 
 
@@ -155,8 +149,9 @@ def small_disk(tmp_path):
     def mount(size: str):
         path = tmp_path / f"disk{len(mounted)}"
         path.mkdir()
-        if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                          capture_output=True).returncode:
+        if subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+        ).returncode:
             pytest.skip("a small tmpfs needs root to mount (CI runs as root)")
         mounted.append(path)
         return path
@@ -166,10 +161,28 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(path)])
 
 
-FULL = {"dqn.py": ["--total-timesteps", "5000", "--learning-starts", "500", "--batch-size", "32",
-                   "--checkpoint-frequency", "1000"],
-        "dqn_atari.py": ["--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "1000",
-                         "--checkpoint-frequency", "200"]}
+FULL = {
+    "dqn.py": [
+        "--total-timesteps",
+        "5000",
+        "--learning-starts",
+        "500",
+        "--batch-size",
+        "32",
+        "--checkpoint-frequency",
+        "1000",
+    ],
+    "dqn_atari.py": [
+        "--total-timesteps",
+        "600",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--checkpoint-frequency",
+        "200",
+    ],
+}
 ALE_BANNER = ("A.L.E: Arcade Learning Environment (version 0.12.1+8a8fafb)", "[Powered by Stella]")  # on stderr
 # a disk too small for the first checkpoint, and one that holds the first but not the second
 SIZES = {"dqn.py": ("200k", "1200k"), "dqn_atari.py": ("2m", "40m")}
@@ -177,34 +190,41 @@ SIZES = {"dqn.py": ("200k", "1200k"), "dqn_atari.py": ("2m", "40m")}
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_atari.py"])
 @pytest.mark.parametrize("which", [0, 1])
-@pytest.mark.parametrize("skip", [False, True])
-def test_a_full_disk_gets_one_sentence_and_leaves_no_partial_file(script, which, skip, small_disk):
+def test_a_full_disk_gets_one_sentence_and_leaves_no_partial_file(script, which, small_disk):
     disk = small_disk(SIZES[script][which])
-    extra = ["--skip-failed-checkpoints"] if skip else []
-    proc = run_script(script, *FULL[script], *extra, cwd=disk, check=False)
+    proc = run_script(script, *FULL[script], cwd=disk, check=False)
     (run_dir,) = run_dirs(disk)
     lines = [line for line in proc.stderr.strip().splitlines() if line not in ALE_BANNER]
     assert "Traceback" not in proc.stderr and not list(disk.glob("runs/*/*.tmp"))
-    if skip:  # the run goes on without the checkpoints it cannot write
-        assert proc.returncode == 0 and lines and all(line.startswith(f"{script}: warning: could not write the "
-                                                                      "checkpoint of step") for line in lines)
-    else:
-        assert proc.returncode == 1 and len(lines) == 1
-        assert lines[0].startswith(f"{script}: error: could not write the checkpoint of step")
-    assert "No space left on device" in lines[0] and "MB free" in lines[0]
+    assert proc.returncode == 1 and len(lines) == 1
+    assert lines[0].startswith(f"{script}: error: could not write the checkpoint of step")
+    assert "No space left on device" in lines[0]
     if which == 0:
         assert "no checkpoint of this run exists" in lines[0] and not os.path.exists(f"{run_dir}/checkpoint.pt")
     else:  # the first checkpoint stayed whole, and the sentence says which step it holds
         step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True)["global_step"]
-        assert f"the checkpoint of step {step:,} is intact; make room, then resume with --resume" in lines[0]
+        resume = f"--resume runs/{os.path.basename(run_dir)}"
+        assert f"the checkpoint of step {step:,} is intact; make room, then resume with {resume}" in lines[0]
 
 
 def test_a_full_disk_under_tensorboard_or_the_saved_model_gets_one_sentence(small_disk):
-    for size, flags, what in (("40k", ["--total-timesteps", "30000"], "the TensorBoard log"),
-                              ("30k", ["--total-timesteps", "600", "--save-model"], "the model")):
+    for size, flags, what in (
+        ("40k", ["--total-timesteps", "30000"], "the TensorBoard log"),
+        ("30k", ["--total-timesteps", "600", "--save-model"], "the model"),
+    ):
         disk = small_disk(size)
-        proc = run_script("dqn.py", *flags, "--learning-starts", "200", "--batch-size", "32",
-                          "--checkpoint-frequency", "0", cwd=disk, check=False)
+        proc = run_script(
+            "dqn.py",
+            *flags,
+            "--learning-starts",
+            "200",
+            "--batch-size",
+            "32",
+            "--checkpoint-frequency",
+            "0",
+            cwd=disk,
+            check=False,
+        )
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
         (line,) = proc.stderr.strip().splitlines()
         assert line.startswith(f"dqn.py: error: could not write {what}") and "No space left on device" in line

@@ -8,6 +8,7 @@ at ε = 0.01) and the criteria sit far below what these runs reach: over 16 runs
 random policy scores ~22. A DQN run on CartPole may still collapse late, so one seed may be weak as long as it
 learned something (twice a random policy's score); the mean over the three must reach 200.
 """
+
 import os
 import subprocess
 import sys
@@ -18,9 +19,29 @@ from helpers import ROOT, run_dirs, scalars
 
 # Short-run settings: a faster learning rate and schedule than the 500k-step defaults, the memory holding the
 # whole run; each seed takes ~30 s on one core.
-FAST = ["--total-timesteps", "50000", "--learning-starts", "1000", "--train-frequency", "2", "--learning-rate", "1e-3",
-        "--batch-size", "64", "--exploration-fraction", "0.1", "--end-e", "0.01", "--buffer-size", "50000",
-        "--save-model", "--eval-episodes", "10", "--checkpoint-frequency", "0"]
+FAST = [
+    "--total-timesteps",
+    "50000",
+    "--learning-starts",
+    "1000",
+    "--train-frequency",
+    "2",
+    "--learning-rate",
+    "1e-3",
+    "--batch-size",
+    "64",
+    "--exploration-fraction",
+    "0.1",
+    "--end-e",
+    "0.01",
+    "--buffer-size",
+    "50000",
+    "--save-model",
+    "--eval-episodes",
+    "10",
+    "--checkpoint-frequency",
+    "0",
+]
 
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_polyak.py"])
@@ -31,8 +52,14 @@ def test_cartpole_is_learned_on_three_seeds(script, tmp_path):
     procs = []
     for seed in (1, 2, 3):  # all three at once: the machine's cores run them side by side
         os.makedirs(tmp_path / str(seed))
-        procs.append(subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--seed", str(seed), "--no-cuda",
-                                       *flags], cwd=tmp_path / str(seed), env=env, stdout=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, os.path.join(ROOT, script), "--seed", str(seed), "--no-cuda", *flags],
+                cwd=tmp_path / str(seed),
+                env=env,
+                stdout=subprocess.DEVNULL,
+            )
+        )
     assert [p.wait(timeout=900) for p in procs] == [0, 0, 0]
     evaluation = []
     for seed in (1, 2, 3):

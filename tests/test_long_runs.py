@@ -1,4 +1,5 @@
 """Long runs survive: periodic atomic checkpoints, resume, Ctrl-C/SIGTERM, bad checkpoints; all three scripts."""
+
 import importlib
 import os
 import random
@@ -11,10 +12,31 @@ import pytest
 import torch
 from helpers import ROOT, run_dirs, run_script, scalars
 
-CLASSIC = ["--total-timesteps", "3000", "--learning-starts", "500", "--batch-size", "32", "--train-frequency", "4",
-           "--buffer-size", "5000"]
-ATARI = ["--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "1000", "--train-frequency", "4",
-         "--target-network-frequency", "100", "--checkpoint-buffer"]
+CLASSIC = [
+    "--total-timesteps",
+    "3000",
+    "--learning-starts",
+    "500",
+    "--batch-size",
+    "32",
+    "--train-frequency",
+    "4",
+    "--buffer-size",
+    "5000",
+]
+ATARI = [
+    "--total-timesteps",
+    "600",
+    "--learning-starts",
+    "200",
+    "--buffer-size",
+    "1000",
+    "--train-frequency",
+    "4",
+    "--target-network-frequency",
+    "100",
+    "--checkpoint-buffer",
+]
 FLAGS = {"dqn.py": CLASSIC, "dqn_polyak.py": CLASSIC, "dqn_atari.py": ATARI}
 SCRIPTS = list(FLAGS)
 
@@ -102,7 +124,7 @@ def test_main_gives_the_signal_handlers_back(script, fails, tmp_path, monkeypatc
     mod = module(script)
     if fails:
         monkeypatch.setattr(mod, "td_update", lambda *a: 1 / 0)
-    mine = lambda signum, frame: None  # noqa: E731
+    mine = lambda signum, frame: None
     before = {sig: signal.signal(sig, mine) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if fails:
@@ -125,13 +147,33 @@ def test_resumed_run_makes_the_same_updates_as_an_uninterrupted_one(script, tmp_
     progress at the checkpoint (env state is not saved): on CartPole the two runs would part there.
     Wall-clock SPS differs too; it is not compared."""
     mod = module(script)
-    common = ["--env-id", "FixedEpisodeEnv-v0", "--learning-starts", "200", "--batch-size", "16",
-              "--train-frequency", "2", "--buffer-size", "3000", "--checkpoint-frequency", "1000", "--no-cuda"]
+    common = [
+        "--env-id",
+        "FixedEpisodeEnv-v0",
+        "--learning-starts",
+        "200",
+        "--batch-size",
+        "16",
+        "--train-frequency",
+        "2",
+        "--buffer-size",
+        "3000",
+        "--checkpoint-frequency",
+        "1000",
+        "--no-cuda",
+    ]
     # ε falls over the first 300 steps in both (a resume keeps the schedule of the run's first length)
     results = {}
-    for name, runs in (("straight", [["--total-timesteps", "2000", "--exploration-fraction", "0.15"]]),
-                       ("resumed", [["--total-timesteps", "1000", "--exploration-fraction", "0.3"],
-                                    ["--total-timesteps", "2000", "--resume", "RUN"]])):
+    for name, runs in (
+        ("straight", [["--total-timesteps", "2000", "--exploration-fraction", "0.15"]]),
+        (
+            "resumed",
+            [
+                ["--total-timesteps", "1000", "--exploration-fraction", "0.3"],
+                ["--total-timesteps", "2000", "--resume", "RUN"],
+            ],
+        ),
+    ):
         os.makedirs(tmp_path / name)
         monkeypatch.chdir(tmp_path / name)
         for extra in runs:
@@ -152,15 +194,16 @@ def test_resumed_run_makes_the_same_updates_as_an_uninterrupted_one(script, tmp_
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_checkpoints_and_prints_the_resume_command(script, signum, tmp_path):
     every = 500 if script != "dqn_atari.py" else 100
-    proc = start_and_wait_for_a_checkpoint(script, tmp_path, every, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                           text=True)  # in the loop: the handlers are in place
+    proc = start_and_wait_for_a_checkpoint(
+        script, tmp_path, every, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )  # in the loop: the handlers are in place
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signum, err
     (run_dir,) = run_dirs(tmp_path)
-    path = os.path.join("runs", os.path.basename(run_dir), "checkpoint.pt")
-    assert f"resume with: python {script} --resume {path}" in out
-    step = torch.load(tmp_path / path, weights_only=True)["global_step"]
+    run = os.path.join("runs", os.path.basename(run_dir))
+    assert f"resume with: python {script} --resume {run}" in out
+    step = torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["global_step"]
     assert step > every and f"checkpoint written at step {step:,}" in out
     assert "Traceback" not in err
 
@@ -175,19 +218,27 @@ def test_bad_checkpoints_are_refused_with_a_sentence(script, tmp_path, monkeypat
     (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
     (tmp_path / "corrupted.pt").write_bytes(b"\x00" * 4096 + good[4096:])
     other = "dqn_polyak.py" if script == "dqn.py" else "dqn.py"
-    torch.save({**torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True), "script": other},
-               tmp_path / "other.pt")
+    torch.save(
+        {**torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True), "script": other},
+        tmp_path / "other.pt",
+    )
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
-    cases = [("truncated.pt", "is not a readable checkpoint"), ("corrupted.pt", "is not a readable checkpoint"),
-             ("other.pt", f"is a checkpoint saved by {other}: resume it with that script"),
-             ("foreign.pt", f"is not a checkpoint saved by {script}"), ("missing.pt", "does not exist")]
+    cases = [
+        ("truncated.pt", "is not a readable checkpoint"),
+        ("corrupted.pt", "is not a readable checkpoint"),
+        ("other.pt", f"is a checkpoint saved by {other}: use that script"),
+        ("foreign.pt", f"is not a checkpoint saved by {script}"),
+        ("missing.pt", "does not exist"),
+    ]
     for name, message in cases:
         with pytest.raises(SystemExit) as exit_info:
             mod.main(mod.parse_args(["--resume", name]))
         text = str(exit_info.value.code)
         assert text.startswith(f"{script}: error: ") and message in text and "\n" not in text, name
-    for bad, message in [(["--learning-rate", "0.5"], "--learning-rate 0.5 differs from the checkpoint's"),
-                         (["--total-timesteps", "10"], "--total-timesteps 10 is below the checkpoint's step")]:
+    for bad, message in [
+        (["--learning-rate", "0.5"], "--learning-rate 0.5 differs from the checkpoint's"),
+        (["--total-timesteps", "10"], "--total-timesteps 10 is below the checkpoint's step"),
+    ]:
         with pytest.raises(SystemExit) as exit_info:
             mod.main(mod.parse_args(["--resume", run_dir, *bad]))
         assert message in str(exit_info.value.code)
@@ -201,9 +252,18 @@ def test_a_finished_run_is_extended_and_its_checkpoint_evaluates(script, tmp_pat
     run_script(script, "--resume", run_dir, "--total-timesteps", str(total + 300), cwd=tmp_path)
     logged = scalars(run_dir)
     assert [s for s, _ in logged["charts/SPS"]] == list(range(100, total + 301, 100))
-    assert logged["charts/epsilon"][-1][1] == pytest.approx(float(module(script).Args().end_e))  # schedule kept its length
-    proc = run_script(script, "--eval-only", "--model-path", os.path.join(run_dir, "checkpoint.pt"),
-                      "--eval-episodes", "1", cwd=tmp_path)
+    assert logged["charts/epsilon"][-1][1] == pytest.approx(
+        float(module(script).Args().end_e)
+    )  # schedule kept its length
+    proc = run_script(
+        script,
+        "--eval-only",
+        "--model-path",
+        os.path.join(run_dir, "checkpoint.pt"),
+        "--eval-episodes",
+        "1",
+        cwd=tmp_path,
+    )
     assert "mean return" in proc.stdout
 
 
@@ -215,8 +275,9 @@ def test_a_resume_without_the_memory_refills_it_before_learning(script, tmp_path
     run_script(script, "--resume", run_dir, "--total-timesteps", str(total + learning_starts + 300), cwd=tmp_path)
     steps = [s for s, _ in scalars(run_dir)["losses/td_loss"]]
     # learning pauses for learning_starts steps after the resume, then goes on
-    assert steps == list(range(learning_starts + 100, total + 1, 100)) + \
-        list(range(total + learning_starts + 100, total + learning_starts + 301, 100))
+    assert steps == list(range(learning_starts + 100, total + 1, 100)) + list(
+        range(total + learning_starts + 100, total + learning_starts + 301, 100)
+    )
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -235,7 +296,8 @@ def test_a_resume_takes_the_flags_as_typed(script, tmp_path, monkeypatch):
     with pytest.raises(SystemExit) as exit_info:
         mod.main(mod.parse_args(["--resume", run_dir, "--learning-rate", str(default.learning_rate)]))
     assert f"--learning-rate {default.learning_rate} differs from the checkpoint's {float(changed)}" in str(
-        exit_info.value.code)
+        exit_info.value.code
+    )
 
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_atari.py"])
@@ -245,7 +307,21 @@ def test_the_target_is_updated_once_per_period_crossed(script, tmp_path, monkeyp
     mod = module(script)
     taus = []
     monkeypatch.setattr(mod, "update_target", lambda target, online, tau: taus.append(tau))
-    mod.main(mod.parse_args([*flags(script, total=400), "--num-envs", "4", "--target-network-frequency", "2",
-                             "--tau", "0.5", "--checkpoint-frequency", "0", "--no-cuda"]))
+    mod.main(
+        mod.parse_args(
+            [
+                *flags(script, total=400),
+                "--num-envs",
+                "4",
+                "--target-network-frequency",
+                "2",
+                "--tau",
+                "0.5",
+                "--checkpoint-frequency",
+                "0",
+                "--no-cuda",
+            ]
+        )
+    )
     learning_starts = int(FLAGS[script][3])
     assert taus == [0.5] * ((400 - learning_starts) // 2)
