@@ -89,8 +89,6 @@ class QNetwork(nn.Module):
 class ReplayBuffer:
     """A ring of the last `capacity` transitions; the oldest is overwritten first."""
 
-    ARRAYS = ("obs", "next_obs", "actions", "rewards", "dones")
-
     def __init__(self, capacity: int, obs_shape: tuple, device: torch.device):
         self.capacity = capacity
         self.device = device
@@ -104,22 +102,19 @@ class ReplayBuffer:
         self.dones = np.zeros(capacity, dtype=np.float32)
 
     @staticmethod
-    def bytes_per_entry(obs_shape: tuple) -> int:
-        # obs and next_obs, action, reward, done
+    def bytes_per_entry(obs_shape: tuple) -> int:  # obs and next_obs, action, reward, done
         return 2 * 4 * int(np.prod(obs_shape)) + 8 + 4 + 4
 
     def add(self, obs, actions, rewards, next_obs, dones, autoreset):
-        """One vector step; env i's is left out where autoreset[i] (see main)."""
-        real = ~autoreset
-        n = int(real.sum())
-        indices = (self.pos + np.arange(n)) % self.capacity
-        self.obs[indices] = obs[real]
-        self.actions[indices] = actions[real]
-        self.rewards[indices] = rewards[real]
-        self.next_obs[indices] = next_obs[real]
-        self.dones[indices] = dones[real]
-        self.pos = (self.pos + n) % self.capacity
-        self.count = min(self.count + n, self.capacity)
+        """One vector step: each env's transition, but where autoreset[i] (see main)."""
+        for i in np.flatnonzero(~autoreset):
+            self.obs[self.pos] = obs[i]
+            self.actions[self.pos] = actions[i]
+            self.rewards[self.pos] = rewards[i]
+            self.next_obs[self.pos] = next_obs[i]
+            self.dones[self.pos] = dones[i]
+            self.pos = (self.pos + 1) % self.capacity
+            self.count = min(self.count + 1, self.capacity)
 
     def sample(self, batch_size: int, rng: np.random.Generator):
         indices = rng.integers(0, self.count, size=batch_size)
@@ -130,31 +125,17 @@ class ReplayBuffer:
         dones = torch.from_numpy(self.dones[indices]).to(self.device)
         return obs, actions, rewards, next_obs, dones
 
-    def state_dict(self) -> dict:
-        # tensors sharing the arrays' memory: torch.save writes them without a copy
-        state = {"pos": self.pos, "count": self.count}
-        for name in self.ARRAYS:
-            state[name] = torch.from_numpy(getattr(self, name))
-        return state
-
-    def load_state_dict(self, state: dict):
-        self.pos = state["pos"]
-        self.count = state["count"]
-        for name in self.ARRAYS:
-            np.copyto(getattr(self, name), state[name].numpy())
-
 
 # ---------------------------------------------------------------- the algorithm's steps
 def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
     return max(start_e + (end_e - start_e) * t / duration, end_e)
 
 
-def select_actions(q_network, obs, epsilon: float, n_actions: int, rng):
+def select_actions(q_network, obs, epsilon: float, n_actions: int, rng, device):
     """ε-greedy: a random action with probability ε, else argmax_a Q(obs, a)."""
     explore = rng.random(len(obs)) < epsilon
     if explore.all():  # while ε is high, most steps need no forward pass
         return rng.integers(n_actions, size=len(obs))
-    device = next(q_network.parameters()).device
     obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
     with torch.no_grad():
         actions = q_network(obs).argmax(dim=1).cpu().numpy()
@@ -187,14 +168,12 @@ def td_update(q_network, target_network, optimizer, batch, gamma, double_dqn):
 @torch.no_grad()
 def update_target(target_network, q_network, tau: float):
     """θ⁻ ← τθ + (1−τ)θ⁻; τ = 1 copies θ exactly."""
-    online = q_network.parameters()
-    for target_param, param in zip(target_network.parameters(), online):
+    for target_param, param in zip(target_network.parameters(), q_network.parameters()):
         target_param.lerp_(param, tau)
 
 
 def crossings(global_step: int, num_envs: int, period: int) -> int:
-    """The multiples of `period` the last vector step passed: periods
-    count environment steps, whatever the number of environments."""
+    """The multiples of `period` the last vector step passed: periods count env steps."""
     return global_step // period - (global_step - num_envs) // period
 
 
@@ -212,11 +191,8 @@ def make_env(env_id: str, idx: int, capture_video: bool, run_name: str):
 
 def make_envs(args: Args, run_name: str, num_envs: int):
     thunks = [make_env(args.env_id, i, args.capture_video, run_name) for i in range(num_envs)]
-    envs = gym.vector.SyncVectorEnv(thunks)
     # the loop relies on NEXT_STEP autoreset (see main)
-    mode = envs.metadata.get("autoreset_mode")
-    require(mode == gym.vector.AutoresetMode.NEXT_STEP, f"the vector env's autoreset mode is {mode}.")
-    return envs
+    return gym.vector.SyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
 
 def check_env(args: Args):
@@ -317,8 +293,7 @@ def main(args: Args):
         return {"q_network": q_network, "eval_returns": returns}
     run_name = reopen_run(checkpoint) if args.resume else new_run(args, create=True)
     envs = make_envs(args, run_name, args.num_envs)
-    fused = device.type in ("cpu", "cuda")  # one kernel for all of Adam's tensors
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)  # one kernel
     target_network = QNetwork(obs_dim, act_space.n, args.hidden_sizes).to(device)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, obs_space.shape, device)
@@ -341,7 +316,7 @@ def main(args: Args):
         q_values = None
         for global_step in range(global_step + args.num_envs, args.total_timesteps + args.num_envs, args.num_envs):
             epsilon = linear_schedule(args.start_e, args.end_e, exploration_steps, global_step)
-            actions = select_actions(q_network, obs, epsilon, act_space.n, rng)
+            actions = select_actions(q_network, obs, epsilon, act_space.n, rng, device)
             next_obs, rewards, terminations, truncations, infos = envs.step(actions)
             # An env whose episode ended on the last step was reset by this
             # one (NEXT_STEP autoreset): its "transition" from the episode's
@@ -363,7 +338,7 @@ def main(args: Args):
 
             logger.evaluate(q_network, global_step)  # if due
             logger.step(global_step, epsilon, loss, q_values)  # every 100 steps
-            if interrupt.signum or checkpoint_due(args, global_step):
+            if interrupt.signum or due(args, global_step, args.checkpoint_frequency):
                 save_checkpoint(run_name, parts, args, rng, logger, global_step, exploration_steps)
             if interrupt.signum:
                 break
@@ -397,25 +372,20 @@ CHECKS = [  # (flags, which values are valid, what a value must be); a flag that
     ("exploration_fraction tau", lambda v: 0 < v <= 1, "in (0, 1]"),
     ("gamma start_e end_e eval_epsilon", lambda v: v is None or 0 <= v <= 1, "in [0, 1]"),
 ]
-# A resumed run takes these flags from the command line (bf16 is dqn_atari.py's); --total-timesteps (which may
-# only be raised) and the evaluation's flags default to the checkpoint's; the others are fixed by it.
+# A resume takes RUN_FLAGS from the command line (bf16: dqn_atari.py's), the others from the checkpoint: fixed
+# but for CHANGEABLE (--total-timesteps may be raised).
 RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_only", "model_path", "resume"}
 RUN_FLAGS |= {"checkpoint_frequency", "checkpoint_buffer", "torch_deterministic"}
 CHANGEABLE = {"total_timesteps", "eval_frequency", "eval_episodes", "eval_epsilon"}
-MODEL_FLAGS = {"env_id", "hidden_sizes"}  # a model is evaluated on its environment, with its network
-
-
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
+MODEL_FLAGS = {"env_id", "hidden_sizes"}  # a model is evaluated on its env and network (hidden_sizes: the MLP's)
 
 
 def check_and_load(args: Args, check_env, bytes_per_entry):
-    """One sentence for a bad input, before anything is made. Returns the env's spaces (part 1's check_env), and
-    the checkpoint of --resume and the model of --eval-only (else None)."""
+    """One sentence for a bad input, before anything is made; the env's spaces, the checkpoint and the model."""
     values = asdict(args)
     for names, valid, phrase in CHECKS:
         for name in [name for name in names.split() if name in values]:
-            require(valid(values[name]), f"{flag(name)} must be {phrase}, got {values[name]!r}.")
+            require(valid(values[name]), f"--{name.replace('_', '-')} must be {phrase}, got {values[name]!r}.")
     require(
         args.batch_size <= args.buffer_size,
         f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size}).",
@@ -428,10 +398,10 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
     checkpoint = None
     model = None
     if args.eval_only:
-        model = load_model(args.model_path)
+        model = load(args.model_path, "--model-path", "model", "network", NETWORK)
         check_same(args, model, MODEL_FLAGS, "the model's", "a model is evaluated where it was trained")
     elif args.resume:
-        checkpoint = load_checkpoint(args.resume)
+        checkpoint = load(args.resume, "--resume", "checkpoint", "script", SCRIPT)
         fixed = checkpoint["args"].keys() - RUN_FLAGS - CHANGEABLE
         check_same(args, checkpoint, fixed, "the checkpoint's", "a resumed run keeps its algorithm and shapes")
         step = checkpoint["global_step"]
@@ -449,16 +419,17 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
 def check_same(args: Args, saved: dict, names: set, whose: str, why: str):
     for name in sorted(names & saved["args"].keys()):
         value = getattr(args, name)
+        option = "--" + name.replace("_", "-")
         require(
             value == saved["args"][name],
-            f"{flag(name)} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).",
+            f"{option} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).",
         )
 
 
 def check_memory(buffer_size: int, bytes_per_entry: int):
-    """Refuses a replay memory that the machine cannot hold now, rather than failing (or swapping) later."""
+    """Refuses a replay memory that the machine cannot hold now (on Linux), rather than failing later."""
     if not os.path.exists("/proc/meminfo"):
-        return  # not Linux: nothing to compare with
+        return
     with open("/proc/meminfo") as f:
         available = [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")][0]
     need = buffer_size * bytes_per_entry  # and about 1 GB for torch, the envs and the batches
@@ -471,7 +442,8 @@ def check_memory(buffer_size: int, bytes_per_entry: int):
 
 
 def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
-    """A checkpoint or a model (a run directory: its checkpoint) whose `key` is `expected`, or one sentence."""
+    """A checkpoint or a model (a run directory: its checkpoint) whose `key` is `expected`, or one sentence.
+    --eval-only takes a model saved by --save-model, a best model or a checkpoint."""
     if os.path.isdir(path):
         path = os.path.join(path, "checkpoint.pt")
     require(os.path.exists(path), f"{flag} {path} does not exist.")
@@ -486,23 +458,14 @@ def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
     return saved
 
 
-def load_checkpoint(path: str) -> dict:
-    return load(path, "--resume", "checkpoint", "script", SCRIPT)
-
-
-def load_model(path: str) -> dict:  # saved by --save-model, a best model, or a checkpoint
-    return load(path, "--model-path", "model", "network", NETWORK)
-
-
 def parse_args(argv=None) -> Args:
-    """The command line. With --resume the checkpoint's flags are the defaults, but for RUN_FLAGS; with --eval-only
-    the model's environment and network are. So what is typed is what differs from them."""
+    """The command line, with the checkpoint's flags as defaults (but RUN_FLAGS), or the model's MODEL_FLAGS."""
     args = tyro.cli(Args, args=argv)
     if args.eval_only and args.model_path:
-        saved = load_model(args.model_path)["args"]
+        saved = load(args.model_path, "--model-path", "model", "network", NETWORK)["args"]
         typed = asdict(args).keys() - MODEL_FLAGS
     elif args.resume and not args.eval_only:
-        saved = load_checkpoint(args.resume)["args"]
+        saved = load(args.resume, "--resume", "checkpoint", "script", SCRIPT)["args"]
         typed = RUN_FLAGS & asdict(args).keys()
     else:
         return args
@@ -512,9 +475,11 @@ def parse_args(argv=None) -> Args:
 
 def save_checkpoint(run_name: str, parts: dict, args: Args, rng, logger, global_step: int, exploration_steps: float):
     """Everything a resume needs to go on exactly where this step left off."""
-    state = {name: part.state_dict() for name, part in parts.items()}
-    if not args.checkpoint_buffer:
-        del state["replay_buffer"]
+    memory = parts["replay_buffer"]
+    state = {name: part.state_dict() for name, part in parts.items() if part is not memory}
+    if args.checkpoint_buffer:  # its arrays as tensors that share their memory: saved without a copy
+        arrays = {name: torch.from_numpy(a) for name, a in vars(memory).items() if isinstance(a, np.ndarray)}
+        state["replay_buffer"] = {"pos": memory.pos, "count": memory.count, **arrays}
     state.update(script=SCRIPT, network=NETWORK, args=asdict(args), run_name=run_name, global_step=global_step)
     state.update(exploration_steps=exploration_steps, recent_returns=list(logger.recent_returns), best=logger.best)
     state.update(rng=rng.bit_generator.state, python_rng=random.getstate(), torch_rng=torch.get_rng_state())
@@ -523,19 +488,24 @@ def save_checkpoint(run_name: str, parts: dict, args: Args, rng, logger, global_
     write(f"runs/{run_name}/checkpoint.pt", state, f"the checkpoint of step {global_step:,}")
 
 
-def checkpoint_due(args: Args, global_step: int) -> bool:
-    """Every `checkpoint_frequency` steps and at the last step."""
-    if not args.checkpoint_frequency:
+def due(args: Args, global_step: int, every: int) -> bool:
+    """Every `every` steps (0: never) and at the last step: checkpoints and evaluations."""
+    if not every:
         return False
-    return global_step >= args.total_timesteps or crossings(global_step, args.num_envs, args.checkpoint_frequency) > 0
+    return global_step >= args.total_timesteps or crossings(global_step, args.num_envs, every) > 0
 
 
 def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
-    """Puts a checkpoint's weights, optimizer, memory (if saved) and random states back. Returns the step, the
-    ε schedule's length (an extended run keeps it) and the step at which learning starts."""
+    """Puts a checkpoint back; returns the step, the ε schedule's length and the step at which learning starts."""
+    memory = parts["replay_buffer"]
     for name, part in parts.items():
-        if name in checkpoint:
+        if part is not memory:
             part.load_state_dict(checkpoint[name])
+    for name, value in checkpoint.get("replay_buffer", {}).items():  # a memory that was not saved is refilled
+        if isinstance(value, torch.Tensor):
+            np.copyto(getattr(memory, name), value.numpy())
+        else:
+            setattr(memory, name, value)
     rng.bit_generator.state = checkpoint["rng"]
     random.setstate(checkpoint["python_rng"])
     torch.set_rng_state(checkpoint["torch_rng"])
@@ -545,14 +515,13 @@ def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
     logger.best = checkpoint["best"]
     global_step = checkpoint["global_step"]
     learning_starts = args.learning_starts
-    if "replay_buffer" not in checkpoint:  # a memory that was not saved is filled again before learning
+    if "replay_buffer" not in checkpoint:
         learning_starts += global_step
     return global_step, checkpoint["exploration_steps"], learning_starts
 
 
 def write(path: str, state: dict, what: str):
-    """To a temporary file, synced, then renamed over the old one: a crash at any instant leaves the old file or
-    the new one, never half of one. A full disk (or quota) stops the run with one sentence."""
+    """Atomic: a crash leaves the old file or the new one, never half. A full disk stops the run with a sentence."""
     try:
         with open(f"{path}.tmp", "wb") as f:
             torch.save(state, f)
@@ -574,8 +543,7 @@ def write(path: str, state: dict, what: str):
 
 
 class Interrupt:
-    """Ctrl-C or SIGTERM finishes the step, checkpoints and exits; a second one exits at once. Leaving the block,
-    however it is left, puts the handlers from before back."""
+    """Ctrl-C or SIGTERM: the step, a checkpoint, exit; a second one exits at once. The old handlers come back."""
 
     signum = 0
 
@@ -658,8 +626,7 @@ class Logger:
             self.recent_returns.append(float(infos["episode"]["r"][i]))
 
     def step(self, global_step: int, epsilon: float, loss, q_values):
-        """Every 100 steps: CleanRL's scalars, and the progress line (redrawn in place every 0.1% of the run on a
-        terminal, printed every 10% into a file)."""
+        """Every 100 steps CleanRL's scalars; the progress line every 0.1% on a terminal, every 10% into a file."""
         if not crossings(global_step, self.args.num_envs, 100):
             return
         self.writer.add_scalar("charts/SPS", self.sps(global_step), global_step)
@@ -693,12 +660,7 @@ class Logger:
 
     def evaluate(self, q_network, global_step: int):
         """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
-        every = self.args.eval_frequency
-        if (
-            not every
-            or global_step < self.args.total_timesteps
-            and not crossings(global_step, self.args.num_envs, every)
-        ):
+        if not due(self.args, global_step, self.args.eval_frequency):
             return
         _, means = evaluate(q_network, self.args, self.run_name)
         for tag, value in means.items():
@@ -711,8 +673,7 @@ class Logger:
 
 
 def save_model(q_network, args: Args, run_name: str, writer: SummaryWriter):
-    """--save-model: the network, then CleanRL's final evaluation (unless --eval-frequency made one at the end),
-    each episode's return at steps 0, 1, ..."""
+    """The network, then CleanRL's final evaluation at steps 0, 1, ... (unless --eval-frequency made one)."""
     path = f"runs/{run_name}/{args.exp_name}.pt"
     write(path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
     show(f"model saved to {path}")
@@ -723,8 +684,7 @@ def save_model(q_network, args: Args, run_name: str, writer: SummaryWriter):
 
 
 class VideoRecorder(gym.Wrapper):
-    """Records episodes 0, 1, 8, 27, ..., 1000, 2000, ... (gymnasium's schedule) to MP4 files with OpenCV, as
-    gymnasium's RecordVideo does with moviepy."""
+    """Episodes 0, 1, 8, 27, ..., 1000, 2000, ... to MP4 files with OpenCV, as RecordVideo does with moviepy."""
 
     def __init__(self, env, folder: str):
         super().__init__(env)
@@ -764,8 +724,7 @@ class VideoRecorder(gym.Wrapper):
 
 
 def ignore_full_disk(hook):
-    """threading.excepthook: a thread that meets a full disk (TensorBoard's writer, first) stays quiet, since the
-    main thread's next write meets the same error and says it in one sentence."""
+    """A thread meeting a full disk (TensorBoard's writer) is quiet: the main thread's next write says it."""
     if not (issubclass(hook.exc_type, OSError) and hook.exc_value.errno in (errno.ENOSPC, errno.EDQUOT)):
         threading.__excepthook__(hook)
 

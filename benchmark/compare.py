@@ -2,7 +2,7 @@
 
     python benchmark/compare.py --what speed       # CartPole-v1 500k steps and Breakout 7k steps, 3 rounds each
     python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000 --envs cartpole --no-sb3
-    python benchmark/compare.py --what speed --before HEAD~3   # and our scripts at a git revision, in each round
+    python benchmark/compare.py --what speed --before HEAD~3 --envs cartpole   # our scripts at a revision too
     python benchmark/compare.py --what returns     # CartPole-v1, Acrobot-v1, MountainCar-v0, seeds 1-3, 500k steps
     python benchmark/compare.py --what atari-returns   # Breakout, seed 1, README's 250k-step schedule (~75 min)
 
@@ -54,17 +54,15 @@ PACKAGES = [
     "setuptools",
 ]  # setuptools: 1.2.0 imports distutils
 WORK = os.path.join(HERE, "results", "work", "compare")
-NAMES = {"ours": "this project", "before": "this project before", "cleanrl": "CleanRL 1.2.0", "sb3": "SB3 2.3.2 DQN"}
+NAMES = {"ours": "this project", "cleanrl": "CleanRL 1.2.0", "sb3": "SB3 2.3.2 DQN"}
 SOURCES = {}  # program: the folder its scripts are run from, copied when the benchmark starts (see snapshot)
 
 
-def snapshot(before: str | None):
-    """Copies our scripts as they are now (and as they were at the git revision `before`) into results/work, so
+def snapshot(revisions: list[str]):
+    """Copies our scripts as they are now (and as they are at each git revision given) into results/work, so
     that the rounds run the code of the benchmark's start, whatever is edited while they run."""
-    for program, revision in (("ours", None), ("before", before)):
-        if program == "before" and not revision:
-            continue
-        folder = os.path.join(WORK, "sources", program)
+    for program, revision in [("ours", None), *((f"ours at {rev}", rev) for rev in revisions)]:
+        folder = os.path.join(WORK, "sources", program.replace(" ", "_"))
         os.makedirs(folder, exist_ok=True)
         for script in ("dqn.py", "dqn_atari.py"):
             if revision:
@@ -103,7 +101,7 @@ DQN("MlpPolicy", "CartPole-v1", learning_rate=2.5e-4, buffer_size=10000, learnin
 
 def command(program: str, script: str, flags: list[str]) -> list[str]:
     """The same run in each program (CleanRL's scripts take booleans as `--cuda False`)."""
-    if program in ("ours", "before"):
+    if program in SOURCES:
         return [sys.executable, os.path.join(SOURCES.get(program, ROOT), f"{script}.py"), "--no-cuda", *flags]
     if program == "sb3":  # only CartPole-v1 with dqn.py's defaults
         return [cleanrl_python(), "-c", SB3_DQN, flags[flags.index("--total-timesteps") + 1]]
@@ -126,7 +124,7 @@ def timed_run(
     if not threads:
         env.pop("OMP_NUM_THREADS", None)
     start = time.perf_counter()
-    with open(os.path.join(cwd, f"{program}.log"), "a") as log:
+    with open(os.path.join(cwd, f"{program.replace(' ', '_')}.log"), "a") as log:
         subprocess.run(
             command(program, script, flags), cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT, check=True
         )
@@ -174,21 +172,23 @@ def speed(cli, out):
     for env_id, script, flags, threads, learning_starts in cases:
         if env_id.split("-")[0].lower().removesuffix("noframeskip") not in cli.envs:
             continue
-        programs = ["ours", *(["before"] if "before" in SOURCES else []), "cleanrl"]
+        programs = [*SOURCES, *(["cleanrl"] if cli.cleanrl else [])]
         programs += ["sb3"] if script == "dqn" and cli.sb3 else []
         out(f"\n{script}.py on {env_id}: {' '.join(flags)}; OMP_NUM_THREADS={threads or 'unset (torch default)'}")
         out(
             "round | "
-            + " | ".join(f"{NAMES[p]}: wall s, learning SPS" for p in programs)
+            + " | ".join(f"{NAMES.get(p, p)}: wall s, learning SPS" for p in programs)
             + " | ours faster than "
-            + ", ".join(NAMES[p] for p in programs[1:])
+            + ", ".join(NAMES.get(p, p) for p in programs[1:])
             + ": ratio of wall times, of SPS"
         )
         ratios = {p: ([], []) for p in programs[1:]}
         for pair in range(1, cli.pairs + 1):
             results = {}
             for program in programs:  # ours, theirs, ours, theirs, ...
-                seconds, run_dir = timed_run(program, script, flags, os.path.join(WORK, "speed", program), threads)
+                seconds, run_dir = timed_run(
+                    program, script, flags, os.path.join(WORK, "speed", program.replace(" ", "_")), threads
+                )
                 tag = "rollout/ep_rew_mean" if program == "sb3" else "charts/SPS"
                 results[program] = seconds, learning_sps(run_dir, learning_starts, tag)
             (ours, ours_sps) = results["ours"]
@@ -203,7 +203,7 @@ def speed(cli, out):
             )
         for p in programs[1:]:
             out(
-                f"median over {cli.pairs} rounds: ours is {statistics.median(ratios[p][0]):.2f}× faster than {NAMES[p]} "
+                f"median over {cli.pairs} rounds: ours is {statistics.median(ratios[p][0]):.2f}× faster than {NAMES.get(p, p)} "
                 f"in wall time, {statistics.median(ratios[p][1]):.2f}× in learning-phase SPS"
             )
 
@@ -316,7 +316,14 @@ def main():
     parser.add_argument("--atari-returns-steps", type=int, default=250000)
     parser.add_argument("--workers", type=int, default=2, help="returns: runs at a time")
     parser.add_argument("--out", default=None, help="default: benchmark/results/compare_{what}.txt")
-    parser.add_argument("--before", metavar="REV", help="speed: our scripts at this git revision too, in each round")
+    parser.add_argument(
+        "--before",
+        metavar="REV",
+        nargs="*",
+        default=[],
+        help="speed: our scripts at these git revisions too, in each round",
+    )
+    parser.add_argument("--no-cleanrl", dest="cleanrl", action="store_false", help="speed: leave CleanRL out")
     cli = parser.parse_args()
     cleanrl_python()
     snapshot(cli.before)

@@ -83,7 +83,7 @@ def main():
         print(f"forward, 1 observation, F.linear on the weights:  {linear:7.1f} µs")
         print(f"forward, 1 observation, dqn.QNetwork:             {per_call(lambda: q(torch.from_numpy(obs))):7.1f} µs")
     print(f"greedy action in numpy (dqn.py's before):          {per_call(lambda: numpy_greedy(q, obs)):7.1f} µs")
-    acting = per_call(lambda: dqn.select_actions(q, obs, 0.0, 2, np.random.default_rng(0)))
+    acting = per_call(lambda: dqn.select_actions(q, obs, 0.0, 2, np.random.default_rng(0), torch.device("cpu")))
     print(f"greedy action, dqn.select_actions at ε = 0:        {acting:7.1f} µs")
 
     memory = dqn.ReplayBuffer(args.buffer_size, (4,), torch.device("cpu"))

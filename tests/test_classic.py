@@ -158,10 +158,12 @@ def test_acting_follows_a_change_to_the_networks_forward(script_name):
     with torch.no_grad():
         q_values = net(tensor)
     rng = np.random.default_rng(0)
-    assert np.array_equal(changed.select_actions(net, obs, 0.0, q_values.shape[1], rng), q_values.argmax(1).numpy())
+    cpu = torch.device("cpu")
+    acted = changed.select_actions(net, obs, 0.0, q_values.shape[1], rng, cpu)
+    assert np.array_equal(acted, q_values.argmax(1).numpy())
     original = changed.QNetwork.forward
     changed.QNetwork.forward = lambda self, x: -original(self, x)  # e.g. a learner's new head
-    acted = changed.select_actions(net, obs, 0.0, q_values.shape[1], rng)
+    acted = changed.select_actions(net, obs, 0.0, q_values.shape[1], rng, cpu)
     assert np.array_equal(acted, q_values.argmin(1).numpy()) and not np.array_equal(acted, q_values.argmax(1).numpy())
 
 

@@ -107,11 +107,13 @@ def test_resume_restores_weights_optimizer_and_memory_bit_for_bit(script, tmp_pa
     assert same_state(out["q_network"].state_dict(), saved["q_network"])
     assert same_state(out["target_network"].state_dict(), saved["target_network"])
     assert same_state(out["optimizer"].state_dict(), saved["optimizer"])
-    memory, saved_memory = out["replay_buffer"].state_dict(), saved["replay_buffer"]
+    memory, saved_memory = out["replay_buffer"], saved["replay_buffer"]
     n = saved_memory["count"]  # dqn_atari.py's memory then takes the new episodes' first frames: one entry more
     assert 0 < n < out["replay_buffer"].capacity
-    assert memory["count"] == n + (script == "dqn_atari.py")
-    assert all(torch.equal(memory[k][:n], saved_memory[k][:n]) for k in saved_memory if k not in ("pos", "count"))
+    assert memory.count == n + (script == "dqn_atari.py")
+    arrays = [k for k in saved_memory if k not in ("pos", "count")]
+    assert len(arrays) == 5  # obs or frames, ...
+    assert all(torch.equal(torch.from_numpy(getattr(memory, k)[:n]), saved_memory[k][:n]) for k in arrays)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
