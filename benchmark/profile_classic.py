@@ -35,7 +35,8 @@ def hand_written_td_update(q_network, target_network, optimizer, batch, gamma: f
     dqn.py: it shows what autograd's bookkeeping costs). The same gradients, bit for bit (checked below)."""
     obs, actions, rewards, next_obs, dones = batch
     with torch.no_grad():
-        (w1, b1), (w2, b2), (w3, b3) = [(layer.weight, layer.bias) for layer in q_network.layers]
+        linears = [layer for layer in q_network.layers if isinstance(layer, torch.nn.Linear)]
+        (w1, b1), (w2, b2), (w3, b3) = [(layer.weight, layer.bias) for layer in linears]
         td_target = rewards + gamma * target_network(next_obs).max(dim=1).values * (1 - dones)
         h1 = torch.relu(torch.addmm(b1, obs, w1.t()))
         h2 = torch.relu(torch.addmm(b2, h1, w2.t()))
@@ -50,14 +51,23 @@ def hand_written_td_update(q_network, target_network, optimizer, batch, gamma: f
     optimizer.step()
 
 
-def numpy_greedy(q, obs):
+def numpy_views(q):
+    """Numpy views of the MLP's weights, made once: they see every optimizer step."""
+    return [
+        (layer.weight.detach().numpy(), layer.bias.detach().numpy())
+        for layer in q.layers
+        if isinstance(layer, torch.nn.Linear)
+    ]
+
+
+def numpy_greedy(views, obs):
     """argmax_a Q(obs, a) in numpy on views of the MLP's weights: the acting path dqn.py had on a CPU before its
     acting went through QNetwork's forward (measured here as the alternative)."""
-    linears = [layer for layer in q.layers if isinstance(layer, torch.nn.Linear)]
+    *hidden, (weight, bias) = views
     x = obs
-    for layer in linears[:-1]:
-        x = np.maximum(x @ layer.weight.detach().numpy().T + layer.bias.detach().numpy(), 0)
-    return (x @ linears[-1].weight.detach().numpy().T + linears[-1].bias.detach().numpy()).argmax(axis=1)
+    for hidden_weight, hidden_bias in hidden:
+        x = np.maximum(x @ hidden_weight.T + hidden_bias, 0)
+    return (x @ weight.T + bias).argmax(axis=1)
 
 
 def f_linear_forward(q, x):
@@ -82,8 +92,10 @@ def main():
         linear = per_call(lambda: f_linear_forward(q, torch.from_numpy(obs)))
         print(f"forward, 1 observation, F.linear on the weights:  {linear:7.1f} µs")
         print(f"forward, 1 observation, dqn.QNetwork:             {per_call(lambda: q(torch.from_numpy(obs))):7.1f} µs")
-    print(f"greedy action in numpy (dqn.py's before):          {per_call(lambda: numpy_greedy(q, obs)):7.1f} µs")
-    acting = per_call(lambda: dqn.select_actions(q, obs, 0.0, 2, np.random.default_rng(0), torch.device("cpu")))
+    views = numpy_views(q)
+    print(f"greedy action in numpy (dqn.py's before):          {per_call(lambda: numpy_greedy(views, obs)):7.1f} µs")
+    acting_rng = np.random.default_rng(0)
+    acting = per_call(lambda: dqn.select_actions(q, obs, 0.0, 2, acting_rng, torch.device("cpu")))
     print(f"greedy action, dqn.select_actions at ε = 0:        {acting:7.1f} µs")
 
     memory = dqn.ReplayBuffer(args.buffer_size, (4,), torch.device("cpu"))
@@ -146,7 +158,7 @@ def main():
     spent = {"numpy": np.zeros(4), "torch": np.zeros(4)}
     n = 5000
     for _ in range(4):
-        for name, greedy in (("numpy", lambda obs: numpy_greedy(q, obs)), ("torch", torch_greedy)):
+        for name, greedy in (("numpy", lambda obs: numpy_greedy(views, obs)), ("torch", torch_greedy)):
             for step in range(1, n + 1):
                 t0 = time.perf_counter()
                 actions = greedy(obs) if rng.random() >= 0.05 else rng.integers(2, size=1)
