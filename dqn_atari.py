@@ -8,9 +8,11 @@
 # loading, checkpoints, interrupts, logging, video), the same in all three scripts: DQN
 # can be read and changed without it. README.md explains the algorithm and the logs.
 import errno
+import fcntl
 import itertools
 import os
 import random
+import shlex
 import signal
 import sys
 import threading
@@ -371,10 +373,10 @@ def main(args: Args):
     q_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     if args.eval_only:
         q_network.load_state_dict(model["q_network"])
-        returns, _ = evaluate(q_network, args, new_run(args, create=False))
+        returns, _ = evaluate(q_network, args, run_name_of(args))
         return {"q_network": q_network, "eval_returns": returns}
-    run_name = reopen_run(checkpoint) if args.resume else new_run(args, create=True)
-    envs = make_envs(args, run_name, args.num_envs)
+    run_dir = run_dir_of(args.resume) if args.resume else new_run(args)
+    envs = make_envs(args, os.path.basename(run_dir), args.num_envs)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)  # one kernel
     target_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
@@ -384,13 +386,13 @@ def main(args: Args):
     global_step = 0
     exploration_steps = args.exploration_fraction * args.total_timesteps
     learning_starts = args.learning_starts
-    logger = Logger(args, run_name)  # TensorBoard, progress line, evaluations
+    logger = Logger(args, run_dir)  # TensorBoard, progress line, evaluations
     if args.resume:
         global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, args)
     checkpoint = None  # lets the memory-mapped file go
-    logger.open(global_step, device)
 
-    with Interrupt() as interrupt:
+    with Run(run_dir) as run:  # the directory locked; Ctrl-C, SIGTERM and SIGHUP checkpoint
+        logger.open(global_step, device)
         # a resumed run starts new episodes, seeded apart
         obs, _ = envs.reset(seed=args.seed + global_step)
         autoreset = np.ones(args.num_envs, dtype=bool)
@@ -427,17 +429,17 @@ def main(args: Args):
 
             logger.evaluate(q_network, global_step)  # if due
             logger.step(global_step, epsilon, loss, q_values)  # every 100 steps
-            if interrupt.signum or due(args, global_step, args.checkpoint_frequency):
-                save_checkpoint(run_name, parts, args, rng, logger, global_step, exploration_steps)
-            if interrupt.signum:
+            if run.signum or due(args, global_step, args.checkpoint_frequency):
+                save_checkpoint(run_dir, parts, args, rng, logger, global_step, exploration_steps)
+            if run.signum:
                 break
     logger.progress(global_step, final=True)
     envs.close()
-    if args.save_model and not interrupt.signum:
-        save_model(q_network, args, run_name, logger.writer)
+    if args.save_model and not run.signum:
+        save_model(q_network, args, run_dir, logger.writer)
     logger.writer.close()
-    interrupt.exit(run_name, global_step)
-    return dict(run_name=run_name, **parts)  # for tests and notebooks that call main()
+    run.exit(args, global_step)
+    return dict(run_dir=run_dir, **parts)  # for tests and notebooks that call main()
 
 
 # ================================================================ part 2: run support
@@ -493,12 +495,16 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
         checkpoint = load(args.resume, "--resume", "checkpoint", "script", SCRIPT)
         fixed = checkpoint["args"].keys() - RUN_FLAGS - CHANGEABLE
         check_same(args, checkpoint, fixed, "the checkpoint's", "a resumed run keeps its algorithm and shapes")
+        run_dir = run_dir_of(args.resume)
+        take_lock(run_dir).close()  # refused now if another process trains the run
         step = checkpoint["global_step"]
-        require(
-            args.total_timesteps >= step,
-            f"--total-timesteps {args.total_timesteps} is below the checkpoint's "
-            f"step {step}: it may only be raised, to extend the run.",
-        )
+        if step >= args.total_timesteps:  # nothing to train: the run is left as it is
+            extend = f"{command(run_dir)} --total-timesteps {2 * step}"
+            show(f"{run_dir} is complete at step {step:,}; extend it with: {extend}")
+            raise SystemExit(0)
+    else:
+        too_long = len(run_name_of(args).encode()) + 4 > 255  # a file name's limit, with room for a -999 suffix
+        require(not too_long, "--exp-name is too long: the run directory's name would pass 255 bytes.")
     obs_space, act_space = check_env(args)
     if not args.eval_only:
         check_memory(args.buffer_size, bytes_per_entry(obs_space.shape))
@@ -562,19 +568,19 @@ def parse_args(argv=None) -> Args:
     return tyro.cli(Args, args=argv, default=Args(**defaults))
 
 
-def save_checkpoint(run_name: str, parts: dict, args: Args, rng, logger, global_step: int, exploration_steps: float):
+def save_checkpoint(run_dir: str, parts: dict, args: Args, rng, logger, global_step: int, exploration_steps: float):
     """Everything a resume needs to go on exactly where this step left off."""
     memory = parts["replay_buffer"]
     state = {name: part.state_dict() for name, part in parts.items() if part is not memory}
     if args.checkpoint_buffer:  # its arrays as tensors that share their memory: saved without a copy
         arrays = {name: torch.from_numpy(a) for name, a in vars(memory).items() if isinstance(a, np.ndarray)}
         state["replay_buffer"] = {"pos": memory.pos, "count": memory.count, **arrays}
-    state.update(script=SCRIPT, network=NETWORK, args=asdict(args), run_name=run_name, global_step=global_step)
+    state.update(script=SCRIPT, network=NETWORK, args=asdict(args), global_step=global_step)
     state.update(exploration_steps=exploration_steps, recent_returns=list(logger.recent_returns), best=logger.best)
     state.update(rng=rng.bit_generator.state, python_rng=random.getstate(), torch_rng=torch.get_rng_state())
     if torch.cuda.is_available():
         state["cuda_rng"] = torch.cuda.get_rng_state_all()
-    write(f"runs/{run_name}/checkpoint.pt", state, f"the checkpoint of step {global_step:,}")
+    write(os.path.join(run_dir, "checkpoint.pt"), state, f"the checkpoint of step {global_step:,}")
 
 
 def due(args: Args, global_step: int, every: int) -> bool:
@@ -606,6 +612,7 @@ def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
     learning_starts = args.learning_starts
     if "replay_buffer" not in checkpoint:
         learning_starts += global_step
+        show(f"the checkpoint holds no replay memory: it is refilled, and learning resumes at step {learning_starts:,}")
     return global_step, checkpoint["exploration_steps"], learning_starts
 
 
@@ -627,70 +634,112 @@ def write(path: str, state: dict, what: str):
         intact = "no checkpoint of this run exists"
         if os.path.exists(f"{run_dir}/checkpoint.pt"):
             step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True, mmap=True)["global_step"]
-            intact = f"the checkpoint of step {step:,} is intact; make room, then resume with --resume {run_dir}"
+            intact = f"the checkpoint of step {step:,} is intact; make room, then resume with: {command(run_dir)}"
         require(False, f"could not write {what} to {path} ({cause.strerror}): {intact}.")
 
 
-class Interrupt:
-    """Ctrl-C or SIGTERM: the step, a checkpoint, exit; a second one exits at once. The old handlers come back."""
+def take_lock(run_dir: str):
+    """The run directory's lock file, locked for this process until it is closed or the process ends (a kill -9
+    too); one sentence, naming the holder, if another process has it."""
+    lock = open(os.path.join(run_dir, ".lock"), "a+")  # noqa: SIM115 (kept open: the lock lasts while it is)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read()
+        lock.close()
+        require(False, f"{run_dir} is being trained by process {holder}: a run has one process at a time.")
+    lock.truncate(0)
+    lock.write(str(os.getpid()))
+    lock.flush()
+    return lock
 
+
+def command(run_dir: str) -> str:
+    """The command that resumes the run, to paste into the shell that started it."""
+    script = sys.argv[0] if os.path.basename(sys.argv[0]) == SCRIPT else SCRIPT
+    return f"python {shlex.quote(script)} --resume {shlex.quote(run_dir)}"
+
+
+class Run:
+    """While a run trains: its directory locked, a checkpoint write it was killed in removed, and Ctrl-C, SIGTERM
+    or SIGHUP (a closed terminal) finishing the step, checkpointing and exiting; a second one exits at once.
+    Leaving the block, however it is left, unlocks and puts the handlers from before back."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     signum = 0
 
+    def __init__(self, run_dir: str):
+        self.run_dir = run_dir
+
     def __enter__(self):
-        self.previous = {sig: signal.signal(sig, self.handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        self.lock = take_lock(self.run_dir)
+        if os.path.exists(os.path.join(self.run_dir, "checkpoint.pt.tmp")):
+            os.remove(os.path.join(self.run_dir, "checkpoint.pt.tmp"))
+        self.previous = {sig: signal.signal(sig, self.handle) for sig in self.SIGNALS}
         return self
 
     def __exit__(self, *exc):
         for sig, handler in self.previous.items():
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: not set from Python
+        self.lock.close()
 
     def handle(self, signum, frame):
         if self.signum:
             os._exit(128 + signum)
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)", flush=True)
+        show(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)")
 
-    def exit(self, run_name: str, global_step: int):
-        """After an interrupt: the command that resumes, and the signal's exit status."""
+    def exit(self, args: Args, global_step: int):
+        """The run's last line: the command that resumes it (then the signal's exit status), or that extends it."""
         if self.signum:
-            show(f"checkpoint written at step {global_step:,}; resume with: python {SCRIPT} --resume runs/{run_name}")
+            show(f"checkpoint written at step {global_step:,}; resume with: {command(self.run_dir)}")
             raise SystemExit(128 + self.signum)
+        if args.checkpoint_frequency:
+            extend = f"{command(self.run_dir)} --total-timesteps {2 * args.total_timesteps}"
+            show(f"checkpoint of step {global_step:,} in {self.run_dir}; extend the run with: {extend}")
 
 
-def new_run(args: Args, create: bool) -> str:
-    """runs/{env}__{exp}__{seed}__{time}, created (suffixed where a run started in the same second has it)."""
-    name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+def run_name_of(args: Args) -> str:
+    return f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+
+def new_run(args: Args) -> str:
+    """Creates runs/{env}__{exp}__{seed}__{time}, suffixed where a run started in the same second has it."""
+    name = run_name_of(args)
     for run_name in [name, *(f"{name}-{k}" for k in range(2, 1000))]:
         try:
-            if create:
-                os.makedirs(f"runs/{run_name}")
-            return run_name
+            os.makedirs(f"runs/{run_name}")
+            return f"runs/{run_name}"
         except FileExistsError:
             pass
     require(False, f"runs/{name} and 998 suffixed directories exist already: clean up runs/.")
 
 
-def reopen_run(checkpoint: dict) -> str:
-    """The resumed run's directory, rid of a checkpoint write that the run was killed in."""
-    run_name = checkpoint["run_name"]
-    if os.path.exists(f"runs/{run_name}/checkpoint.pt.tmp"):
-        os.remove(f"runs/{run_name}/checkpoint.pt.tmp")
-    return run_name
+def run_dir_of(resume: str) -> str:
+    """--resume's run directory: the one given, or the one that holds the checkpoint given, wherever it is."""
+    if os.path.isdir(resume):
+        return resume
+    return os.path.dirname(resume) or "."
 
 
-def show(line: str):
-    """Prints a line; on a terminal, it first clears the progress line that is redrawn in place."""
+def show(line: str, end: str = "\n"):
+    """Prints a line, on a terminal over the progress line. A closed output (a dropped SSH session, a `| head`)
+    drops what is printed from then on, never the run."""
     if sys.stdout.isatty():
         line = "\r\033[K" + line
-    print(line, flush=True)
+    try:
+        print(line, end=end, flush=True)
+    except OSError:  # BrokenPipeError, or EIO from a terminal that is gone
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 class Logger:
     """TensorBoard with CleanRL's tags, the progress line, and the evaluations with the best model."""
 
-    def __init__(self, args: Args, run_name: str):
+    def __init__(self, args: Args, run_dir: str):
         self.args = args
-        self.run_name = run_name
+        self.run_dir = run_dir
         self.recent_returns = deque(maxlen=20)  # the progress line's mean return
         self.best = {"value": -np.inf, "step": 0}  # the best evaluation so far
 
@@ -698,12 +747,12 @@ class Logger:
         """The log, from this step on: a resumed run drops what the old one logged after its checkpoint."""
         self.start_time = time.time()
         self.start_step = global_step
-        self.writer = SummaryWriter(f"runs/{self.run_name}", purge_step=global_step + 1 if global_step else None)
+        self.writer = SummaryWriter(self.run_dir, purge_step=global_step + 1 if global_step else None)
         resumed = f", resumed at step {global_step:,}" if global_step else ""
         if not global_step:  # the flags, as a table in the TEXT tab (a resumed run has it)
             rows = "\n".join(f"|{name}|{value}|" for name, value in asdict(self.args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
-        show(f"{SCRIPT}: run {self.run_name} on {device}{resumed}: tensorboard --logdir runs")
+        show(f"{SCRIPT}: run {self.run_dir} on {device}{resumed}: tensorboard --logdir {os.path.dirname(self.run_dir)}")
 
     def episodes(self, infos: dict, global_step: int):
         """Each training episode that ended on this step."""
@@ -742,32 +791,32 @@ class Logger:
             f"{self.sps(global_step):6,.0f} SPS | mean return (last 20) {mean} | "
             f"ETA {hours:02d}:{minutes:02d}:{seconds:02d}"
         )
+        end = "\n"
         if sys.stdout.isatty() and not final:
-            print("\r" + line, end="", flush=True)
-        else:
-            show(line)
+            end = ""  # redrawn in place
+        show(line, end)
 
     def evaluate(self, q_network, global_step: int):
         """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
         if not due(self.args, global_step, self.args.eval_frequency):
             return
-        _, means = evaluate(q_network, self.args, self.run_name)
+        _, means = evaluate(q_network, self.args, os.path.basename(self.run_dir))
         for tag, value in means.items():
             self.writer.add_scalar(f"eval/{tag}", value, global_step)
         if means["episodic_return"] > self.best["value"]:
             self.best = {"value": means["episodic_return"], "step": global_step}
             model = dict(script=SCRIPT, network=NETWORK, args=asdict(self.args), q_network=q_network.state_dict())
-            path = f"runs/{self.run_name}/{self.args.exp_name}_best.pt"
+            path = os.path.join(self.run_dir, f"{self.args.exp_name}_best.pt")
             write(path, {**model, "best": self.best}, f"the best model (step {global_step:,})")
 
 
-def save_model(q_network, args: Args, run_name: str, writer: SummaryWriter):
+def save_model(q_network, args: Args, run_dir: str, writer: SummaryWriter):
     """The network, then CleanRL's final evaluation at steps 0, 1, ... (unless --eval-frequency made one)."""
-    path = f"runs/{run_name}/{args.exp_name}.pt"
+    path = os.path.join(run_dir, f"{args.exp_name}.pt")
     write(path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
     show(f"model saved to {path}")
     if not args.eval_frequency:
-        returns, _ = evaluate(q_network, args, run_name)
+        returns, _ = evaluate(q_network, args, os.path.basename(run_dir))
         for idx, episodic_return in enumerate(returns):
             writer.add_scalar("eval/episodic_return", episodic_return, idx)
 

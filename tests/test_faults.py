@@ -203,8 +203,8 @@ def test_a_full_disk_gets_one_sentence_and_leaves_no_partial_file(script, which,
         assert "no checkpoint of this run exists" in lines[0] and not os.path.exists(f"{run_dir}/checkpoint.pt")
     else:  # the first checkpoint stayed whole, and the sentence says which step it holds
         step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True)["global_step"]
-        resume = f"--resume runs/{os.path.basename(run_dir)}"
-        assert f"the checkpoint of step {step:,} is intact; make room, then resume with {resume}" in lines[0]
+        resume = f"python {os.path.join(ROOT, script)} --resume runs/{os.path.basename(run_dir)}"
+        assert f"the checkpoint of step {step:,} is intact; make room, then resume with: {resume}" in lines[0]
 
 
 def test_a_full_disk_under_tensorboard_or_the_saved_model_gets_one_sentence(small_disk):

@@ -102,15 +102,17 @@ def test_resume_restores_weights_optimizer_and_memory_bit_for_bit(script, tmp_pa
     mod.main(mod.parse_args([*flags(script), "--no-cuda"]))
     (run_dir,) = run_dirs(tmp_path)
     saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
-    # resume the finished run without extending it: nothing is trained, everything is restored
-    out = mod.main(mod.parse_args(["--resume", run_dir, "--no-cuda"]))
+    # resume the finished run for one more step, which crosses no training or target period: nothing is
+    # trained, everything is restored, and the memory takes the step's transition
+    total = str(saved["global_step"] + 1)
+    out = mod.main(mod.parse_args(["--resume", run_dir, "--total-timesteps", total, "--no-cuda"]))
     assert same_state(out["q_network"].state_dict(), saved["q_network"])
     assert same_state(out["target_network"].state_dict(), saved["target_network"])
     assert same_state(out["optimizer"].state_dict(), saved["optimizer"])
     memory, saved_memory = out["replay_buffer"], saved["replay_buffer"]
-    n = saved_memory["count"]  # dqn_atari.py's memory then takes the new episodes' first frames: one entry more
+    n = saved_memory["count"]  # dqn_atari.py's memory also takes the new episodes' first frames: one entry more
     assert 0 < n < out["replay_buffer"].capacity
-    assert memory.count == n + (script == "dqn_atari.py")
+    assert memory.count == n + 1 + (script == "dqn_atari.py")
     arrays = [k for k in saved_memory if k not in ("pos", "count")]
     assert len(arrays) == 5  # obs or frames, ...
     assert all(torch.equal(torch.from_numpy(getattr(memory, k)[:n]), saved_memory[k][:n]) for k in arrays)
@@ -204,7 +206,7 @@ def test_interrupt_checkpoints_and_prints_the_resume_command(script, signum, tmp
     assert proc.returncode == 128 + signum, err
     (run_dir,) = run_dirs(tmp_path)
     run = os.path.join("runs", os.path.basename(run_dir))
-    assert f"resume with: python {script} --resume {run}" in out
+    assert f"resume with: python {os.path.join(ROOT, script)} --resume {run}" in out
     step = torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["global_step"]
     assert step > every and f"checkpoint written at step {step:,}" in out
     assert "Traceback" not in err
@@ -237,13 +239,9 @@ def test_bad_checkpoints_are_refused_with_a_sentence(script, tmp_path, monkeypat
             mod.main(mod.parse_args(["--resume", name]))
         text = str(exit_info.value.code)
         assert text.startswith(f"{script}: error: ") and message in text and "\n" not in text, name
-    for bad, message in [
-        (["--learning-rate", "0.5"], "--learning-rate 0.5 differs from the checkpoint's"),
-        (["--total-timesteps", "10"], "--total-timesteps 10 is below the checkpoint's step"),
-    ]:
-        with pytest.raises(SystemExit) as exit_info:
-            mod.main(mod.parse_args(["--resume", run_dir, *bad]))
-        assert message in str(exit_info.value.code)
+    with pytest.raises(SystemExit) as exit_info:
+        mod.main(mod.parse_args(["--resume", run_dir, "--learning-rate", "0.5"]))
+    assert "--learning-rate 0.5 differs from the checkpoint's" in str(exit_info.value.code)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
