@@ -1,6 +1,6 @@
-# DQN for vector observations (CartPole-v1, Acrobot-v1, MountainCar-v0, ...) in one file.
+# DQN for vector observations (CartPole-v1, Acrobot-v1, ...) in one file.
 # Mnih et al. 2015: experience replay, a TD target from a target network, ε-greedy acting.
-# The target network is a copy of the online one, made every `target_network_frequency` steps.
+# The target network is a copy of the online one, made every N steps.
 #
 # Part 1, to the end of `main`, is DQN: the flags, the network, the replay memory, the
 # algorithm's steps, and `main` with the training loop. Part 2 is run support (checks,
@@ -34,7 +34,7 @@ NETWORK = "mlp"  # saved with each model: a model of another network is refused
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT[: -len(".py")]  # this experiment's name, part of the run's
+    exp_name: str = SCRIPT[: -len(".py")]  # the experiment's name, in the run directory's
     seed: int = 1  # the seed of python, numpy, torch and the environments
     torch_deterministic: bool = True  # if toggled, cudnn picks deterministic algorithms
     cuda: bool = True  # if toggled, runs on the GPU when there is one
@@ -62,14 +62,14 @@ class Args:
     batch_size: int = 128  # the transitions in a minibatch
     start_e: float = 1.0  # epsilon at the start
     end_e: float = 0.05  # epsilon at the end of its schedule
-    exploration_fraction: float = 0.5  # the fraction of the run over which epsilon falls
-    double_dqn: bool = False  # if toggled, Double DQN: θ picks the next action, θ⁻ values it
+    exploration_fraction: float = 0.5  # the fraction of the run epsilon falls over
+    double_dqn: bool = False  # if toggled, Double DQN (van Hasselt et al. 2016)
     learning_starts: int = 10000  # the step at which learning starts
     train_frequency: int = 10  # the steps between gradient steps
     hidden_sizes: tuple[int, ...] = (120, 84)  # the widths of the hidden layers
 
 
-# ---------------------------------------------------------------- the network
+# ---------------- the network
 class QNetwork(nn.Module):
     def __init__(self, obs_dim: int, n_actions: int, hidden_sizes: tuple[int, ...]):
         super().__init__()
@@ -86,7 +86,7 @@ class QNetwork(nn.Module):
         return self.layers(x)
 
 
-# ---------------------------------------------------------------- the replay memory
+# ---------------- the replay memory
 class ReplayBuffer:
     """A ring of the last `capacity` transitions; the oldest is overwritten first."""
 
@@ -103,7 +103,7 @@ class ReplayBuffer:
         self.dones = np.zeros(capacity, dtype=np.float32)
 
     @staticmethod
-    def bytes_per_entry(obs_shape: tuple) -> int:  # obs and next_obs, action, reward, done
+    def bytes_per_entry(obs_shape: tuple) -> int:  # obs, next_obs, action, reward, done
         return 2 * 4 * int(np.prod(obs_shape)) + 8 + 4 + 4
 
     def add(self, obs, actions, rewards, next_obs, dones, autoreset):
@@ -127,7 +127,7 @@ class ReplayBuffer:
         return obs, actions, rewards, next_obs, dones
 
 
-# ---------------------------------------------------------------- the algorithm's steps
+# ---------------- the algorithm's steps
 def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
     return max(start_e + (end_e - start_e) * t / duration, end_e)
 
@@ -174,7 +174,7 @@ def update_target(target_network, q_network, tau: float):
 
 
 def crossings(global_step: int, num_envs: int, period: int) -> int:
-    """The multiples of `period` the last vector step passed: periods count env steps."""
+    """The multiples of `period` passed: periods count env steps."""
     return global_step // period - (global_step - num_envs) // period
 
 
@@ -197,7 +197,7 @@ def make_envs(args: Args, run_name: str, num_envs: int):
 
 
 def check_env(args: Args):
-    """Makes the env once, to see that DQN with an MLP can run it; returns its spaces."""
+    """Makes the env once, to see that this MLP can learn it; its spaces."""
     env_id = args.env_id
     try:
         env = gym.make(env_id)
@@ -222,12 +222,9 @@ def check_env(args: Args):
 
 @torch.no_grad()
 def evaluate(q_network, args: Args, run_name: str):
-    """Plays `eval_episodes` episodes, on an env and a generator of its own.
-
-    Returns the returns and the means logged under eval/. Over the states
-    visited, q_estimate is the mean max_a Q(s, a), discounted_return the mean
-    return G = Σ γ^k r that followed: their gap is the overestimation.
-    """
+    """Plays `eval_episodes` episodes on an env and a generator of its own: the returns, and
+    the eval/ means. q_estimate - discounted_return, the mean max_a Q(s, a) over the states
+    visited minus the mean G = Σ γ^k r that followed them, is the overestimation."""
     envs = make_envs(args, f"{run_name}-eval", 1)
     rng = np.random.default_rng(args.seed + 100)
     epsilon = args.end_e if args.eval_epsilon is None else args.eval_epsilon
@@ -256,7 +253,7 @@ def evaluate(q_network, args: Args, run_name: str):
             discount = lambda g, r: r + args.gamma * g
             returns_to_go = list(itertools.accumulate(episode_rewards[::-1], discount))[::-1]
             kept = len(episode_rewards)
-            if truncations[0]:  # the time limit cut G short in the last 1/(1−γ) states
+            if truncations[0]:  # G is cut short in the last 1/(1−γ) states
                 kept = max(kept - round(1 / max(1 - args.gamma, 1e-9)), 0)
             estimates += episode_estimates[:kept]
             discounted += returns_to_go[:kept]
@@ -266,15 +263,13 @@ def evaluate(q_network, args: Args, run_name: str):
     envs.close()
     mean = f"{np.mean(returns):.2f} ± {np.std(returns):.2f}"
     show(f"eval: mean return {mean} over {len(returns)} episodes: {[round(r, 2) for r in returns]}")
-    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates)
-    tags["discounted_return"] = discounted
+    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates, discounted_return=discounted)
     means = {tag: float(np.mean(x)) if x else float("nan") for tag, x in tags.items()}
     return returns, means
 
 
-# ---------------------------------------------------------------- main: set up, then the loop
+# ---------------- main: set up, then the loop
 def main(args: Args):
-    # every input is checked before anything is made
     obs_space, act_space, checkpoint, model = check_and_load(args, check_env, ReplayBuffer.bytes_per_entry)
 
     random.seed(args.seed)
@@ -286,16 +281,15 @@ def main(args: Args):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     rng = np.random.default_rng(args.seed)  # exploration and minibatch sampling
 
-    obs_dim = obs_space.shape[0]
-    q_network = QNetwork(obs_dim, act_space.n, args.hidden_sizes).to(device)
+    q_network = QNetwork(obs_space.shape[0], act_space.n, args.hidden_sizes).to(device)
     if args.eval_only:
         q_network.load_state_dict(model["q_network"])
         returns, _ = evaluate(q_network, args, run_name_of(args))
         return {"q_network": q_network, "eval_returns": returns}
     run_dir = run_dir_of(args.resume) if args.resume else new_run(args)
     envs = make_envs(args, os.path.basename(run_dir), args.num_envs)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)  # one kernel
-    target_network = QNetwork(obs_dim, act_space.n, args.hidden_sizes).to(device)
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
+    target_network = QNetwork(obs_space.shape[0], act_space.n, args.hidden_sizes).to(device)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, obs_space.shape, device)
 
@@ -308,10 +302,9 @@ def main(args: Args):
         global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, args)
     checkpoint = None  # lets the memory-mapped file go
 
-    with Run(run_dir) as run:  # the directory locked; Ctrl-C, SIGTERM and SIGHUP checkpoint
+    with Run(run_dir) as run:  # locks the run; Ctrl-C, SIGTERM, SIGHUP: a checkpoint
         logger.open(global_step, device)
-        # a resumed run starts new episodes, seeded apart
-        obs, _ = envs.reset(seed=args.seed + global_step)
+        obs, _ = envs.reset(seed=args.seed + global_step)  # seeded apart on a resume
         autoreset = np.zeros(args.num_envs, dtype=bool)  # which envs this step resets
         loss = None
         q_values = None

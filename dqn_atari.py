@@ -38,7 +38,7 @@ gym.register_envs(ale_py)
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT[: -len(".py")]  # this experiment's name, part of the run's
+    exp_name: str = SCRIPT[: -len(".py")]  # the experiment's name, in the run directory's
     seed: int = 1  # the seed of python, numpy, torch and the environments
     torch_deterministic: bool = True  # if toggled, cudnn picks deterministic algorithms
     cuda: bool = True  # if toggled, runs on the GPU when there is one
@@ -67,13 +67,13 @@ class Args:
     batch_size: int = 32  # the transitions in a minibatch
     start_e: float = 1.0  # epsilon at the start
     end_e: float = 0.01  # epsilon at the end of its schedule
-    exploration_fraction: float = 0.10  # the fraction of the run over which epsilon falls
-    double_dqn: bool = False  # if toggled, Double DQN: θ picks the next action, θ⁻ values it
+    exploration_fraction: float = 0.10  # the fraction of the run epsilon falls over
+    double_dqn: bool = False  # if toggled, Double DQN (van Hasselt et al. 2016)
     learning_starts: int = 80000  # the step at which learning starts
     train_frequency: int = 4  # the steps between gradient steps
 
 
-# ---------------------------------------------------------------- the network
+# ---------------- the network
 class QNetwork(nn.Module):
     """The Nature DQN: three convolutions and a 512-unit layer."""
 
@@ -99,7 +99,7 @@ class QNetwork(nn.Module):
         return self.layers(x / 255.0)
 
 
-# ---------------------------------------------------------------- the replay memory
+# ---------------- the replay memory
 class ReplayBuffer:
     """Each frame once, each env's stream in a column of a ring; stacks rebuilt on sampling.
 
@@ -168,7 +168,7 @@ class ReplayBuffer:
         return tuple(torch.from_numpy(a).to(self.device) for a in arrays)
 
 
-# ---------------------------------------------------------------- the algorithm's steps
+# ---------------- the algorithm's steps
 def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
     return max(start_e + (end_e - start_e) * t / duration, end_e)
 
@@ -217,7 +217,7 @@ def update_target(target_network, q_network, tau: float):
 
 
 def crossings(global_step: int, num_envs: int, period: int) -> int:
-    """The multiples of `period` the last vector step passed: periods count env steps."""
+    """The multiples of `period` passed: periods count env steps."""
     return global_step // period - (global_step - num_envs) // period
 
 
@@ -306,12 +306,9 @@ def check_env(args: Args):
 
 @torch.no_grad()
 def evaluate(q_network, args: Args, run_name: str):
-    """Plays `eval_episodes` games, on an env and a generator of its own.
-
-    Returns the returns and the means logged under eval/. Over the states
-    visited, q_estimate is the mean max_a Q(s, a), discounted_return the mean
-    return G = Σ γ^k r that followed: their gap is the overestimation.
-    """
+    """Plays `eval_episodes` games on an env and a generator of its own: the returns, and
+    the eval/ means. q_estimate - discounted_return, the mean max_a Q(s, a) over the states
+    visited minus the mean G = Σ γ^k r that followed them, is the overestimation."""
     envs = make_envs(args, f"{run_name}-eval", 1)
     rng = np.random.default_rng(args.seed + 100)
     epsilon = args.end_e if args.eval_epsilon is None else args.eval_epsilon
@@ -340,7 +337,7 @@ def evaluate(q_network, args: Args, run_name: str):
             discount = lambda g, r: r + args.gamma * g
             returns_to_go = list(itertools.accumulate(episode_rewards[::-1], discount))[::-1]
             kept = len(episode_rewards)
-            if truncations[0]:  # the time limit cut G short in the last 1/(1−γ) states
+            if truncations[0]:  # G is cut short in the last 1/(1−γ) states
                 kept = max(kept - round(1 / max(1 - args.gamma, 1e-9)), 0)
             estimates += episode_estimates[:kept]
             discounted += returns_to_go[:kept]
@@ -350,15 +347,13 @@ def evaluate(q_network, args: Args, run_name: str):
     envs.close()
     mean = f"{np.mean(returns):.2f} ± {np.std(returns):.2f}"
     show(f"eval: mean return {mean} over {len(returns)} episodes: {[round(r, 2) for r in returns]}")
-    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates)
-    tags["discounted_return"] = discounted
+    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates, discounted_return=discounted)
     means = {tag: float(np.mean(x)) if x else float("nan") for tag, x in tags.items()}
     return returns, means
 
 
-# ---------------------------------------------------------------- main: set up, then the loop
+# ---------------- main: set up, then the loop
 def main(args: Args):
-    # every input is checked before anything is made
     obs_space, act_space, checkpoint, model = check_and_load(args, check_env, ReplayBuffer.bytes_per_entry)
 
     random.seed(args.seed)
@@ -377,7 +372,7 @@ def main(args: Args):
         return {"q_network": q_network, "eval_returns": returns}
     run_dir = run_dir_of(args.resume) if args.resume else new_run(args)
     envs = make_envs(args, os.path.basename(run_dir), args.num_envs)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)  # one kernel
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
     target_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, args.num_envs, device)
@@ -391,10 +386,9 @@ def main(args: Args):
         global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, args)
     checkpoint = None  # lets the memory-mapped file go
 
-    with Run(run_dir) as run:  # the directory locked; Ctrl-C, SIGTERM and SIGHUP checkpoint
+    with Run(run_dir) as run:  # locks the run; Ctrl-C, SIGTERM, SIGHUP: a checkpoint
         logger.open(global_step, device)
-        # a resumed run starts new episodes, seeded apart
-        obs, _ = envs.reset(seed=args.seed + global_step)
+        obs, _ = envs.reset(seed=args.seed + global_step)  # seeded apart on a resume
         autoreset = np.ones(args.num_envs, dtype=bool)
         zeros = np.zeros(args.num_envs)
         replay_buffer.add(zeros, zeros, obs, ~autoreset, autoreset)  # the first frames
