@@ -212,6 +212,7 @@ def test_smoke_run_save_and_eval(num_envs, tmp_path):
     assert "step 400/400 100.0%" in proc.stdout
 
 
+@pytest.mark.slow
 def test_bf16_and_video(tmp_path):
     """--bf16 trains (finite losses, not the fp32 ones), a resume may switch it, and --capture-video writes the
     first environment's episodes."""

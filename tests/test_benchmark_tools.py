@@ -5,7 +5,10 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from helpers import ROOT, scalars
+
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m 'not slow') leaves these out
 
 GRID = [
     sys.executable,

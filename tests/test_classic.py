@@ -303,6 +303,7 @@ def test_eval_only_plays_the_saved_weights(script, tmp_path, monkeypatch):
     assert means[1] > 8 and means[0] < 1, means
 
 
+@pytest.mark.slow
 def test_same_seed_same_run(script, tmp_path):
     flags = [*short(script), "--total-timesteps", "1500", "--seed", "5"]
     for name in ("a", "b"):

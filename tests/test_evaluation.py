@@ -134,6 +134,7 @@ def test_periodic_evaluation_steps_tags_and_best_model(script, num_envs, tmp_pat
     assert f"mean return {best_value:.2f} " in proc.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", CLASSIC)
 def test_evaluation_leaves_training_unchanged(script, tmp_path):
     flags = [*CARTPOLE, "--total-timesteps", "2500", "--seed", "3"]
@@ -147,6 +148,7 @@ def test_evaluation_leaves_training_unchanged(script, tmp_path):
         assert plain[tag] == evaluated[tag], tag
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", CLASSIC)
 def test_the_best_evaluation_survives_a_resume(script, tmp_path):
     """A checkpoint's best value (here raised above anything the run can reach) is kept on a resume: no later
@@ -238,6 +240,7 @@ def test_defaults_keep_cleanrls_algorithm(script):
     assert args.eval_frequency == 0 and args.eval_epsilon is None and not args.double_dqn
 
 
+@pytest.mark.slow
 def test_the_evaluation_may_change_on_a_resume_but_double_dqn_may_not(tmp_path):
     run_script("dqn.py", *CARTPOLE, "--total-timesteps", "600", "--eval-frequency", "300", cwd=tmp_path)
     (run_dir,) = run_dirs(tmp_path)

@@ -44,6 +44,7 @@ def test_an_exp_name_that_cannot_be_a_file_name_is_refused_before_training(scrip
     assert "--exp-name must be a file name" in text and not os.path.exists(tmp_path / "runs")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", RUNNING)
 def test_runs_started_in_the_same_second_get_their_own_directories(script, tmp_path):
     """Two processes started together, and every name they could take in the next 20 s already taken: each run
@@ -71,6 +72,7 @@ def test_runs_started_in_the_same_second_get_their_own_directories(script, tmp_p
         assert len([f for f in os.listdir(d) if f.startswith("events.out")]) == 1 and "checkpoint.pt" in os.listdir(d)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", RUNNING)
 def test_a_resume_removes_a_checkpoint_write_left_half_done(script, tmp_path):
     run_script(script, *TINY[script], cwd=tmp_path)
@@ -188,6 +190,7 @@ ALE_BANNER = ("A.L.E: Arcade Learning Environment (version 0.12.1+8a8fafb)", "[P
 SIZES = {"dqn.py": ("200k", "1200k"), "dqn_atari.py": ("2m", "40m")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_atari.py"])
 @pytest.mark.parametrize("which", [0, 1])
 def test_a_full_disk_gets_one_sentence_and_leaves_no_partial_file(script, which, small_disk):
@@ -207,6 +210,7 @@ def test_a_full_disk_gets_one_sentence_and_leaves_no_partial_file(script, which,
         assert f"the checkpoint of step {step:,} is intact; make room, then resume with: {resume}" in lines[0]
 
 
+@pytest.mark.slow
 def test_a_full_disk_under_tensorboard_or_the_saved_model_gets_one_sentence(small_disk):
     for size, flags, what in (
         ("40k", ["--total-timesteps", "30000"], "the TensorBoard log"),

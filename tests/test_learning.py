@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from helpers import ROOT, run_dirs, scalars
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m 'not slow') leaves these out
+
 # Short-run settings: a faster learning rate and schedule than the 500k-step defaults, the memory holding the
 # whole run; each seed takes ~30 s on one core.
 FAST = [

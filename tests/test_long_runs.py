@@ -12,6 +12,8 @@ import pytest
 import torch
 from helpers import ROOT, run_dirs, run_script, scalars
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m 'not slow') leaves these out
+
 CLASSIC = [
     "--total-timesteps",
     "3000",

@@ -12,6 +12,8 @@ import time
 import pytest
 from helpers import ROOT, scalars
 
+pytestmark = pytest.mark.slow  # the fast tier (pytest -m 'not slow') leaves these out
+
 GRID = [
     sys.executable,
     os.path.join(ROOT, "benchmark", "run_grid.py"),
