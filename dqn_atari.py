@@ -746,7 +746,8 @@ class Logger:
         if not global_step:  # the flags, as a table in the TEXT tab (a resumed run has it)
             rows = "\n".join(f"|{name}|{value}|" for name, value in asdict(self.args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
-        show(f"{SCRIPT}: run {self.run_dir} on {device}{resumed}: tensorboard --logdir {os.path.dirname(self.run_dir)}")
+        logdir = os.path.dirname(os.path.normpath(self.run_dir)) or ".."  # the folder that holds the run
+        show(f"{SCRIPT}: run {self.run_dir} on {device}{resumed}: tensorboard --logdir {logdir}")
 
     def episodes(self, infos: dict, global_step: int):
         """Each training episode that ended on this step."""
