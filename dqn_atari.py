@@ -43,6 +43,9 @@ class Args:
     torch_deterministic: bool = True  # if toggled, cudnn picks deterministic algorithms
     cuda: bool = True  # if toggled, runs on the GPU when there is one
     torch_threads: int = 0  # torch's CPU threads (0: torch's choice, one per core: fastest)
+    track: bool = False  # if toggled, logs to Weights & Biases too
+    wandb_project_name: str = "cleanRL"  # the W&B project
+    wandb_entity: str | None = None  # the W&B team (None: yours)
     bf16: bool = False  # if toggled, gradient steps compute in bfloat16 (README's Speed)
     capture_video: bool = False  # if toggled, records episodes to `videos/{run}/`
     save_model: bool = False  # if toggled, saves `runs/{run}/{exp_name}.pt` at the end
@@ -431,7 +434,7 @@ def main(args: Args):
     envs.close()
     if args.save_model and not run.signum:
         save_model(q_network, args, run_dir, logger.writer)
-    logger.writer.close()
+    logger.close()
     run.exit(args, global_step)
     return dict(run_dir=run_dir, **parts)  # for tests and notebooks that call main()
 
@@ -446,22 +449,25 @@ def require(condition, message: str):
         raise SystemExit(f"{SCRIPT}: error: {message}")
 
 
-CHECKS = [  # (flags, which values are valid, what a value must be); a flag that a script lacks is skipped
-    ("total_timesteps num_envs buffer_size batch_size train_frequency", lambda v: v > 0, "a positive integer"),
-    ("target_network_frequency eval_episodes", lambda v: v > 0, "a positive integer"),
-    ("checkpoint_frequency eval_frequency torch_threads", lambda v: v >= 0, "0 or more"),
-    ("learning_rate", lambda v: 0 < v < float("inf"), "a positive number"),  # nan fails it too
-    ("seed", lambda v: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
-    ("exp_name", lambda v: v not in ("", ".", "..") and "/" not in v and "\0" not in v, "a file name (no '/')"),
-    ("hidden_sizes", lambda v: len(v) > 0 and min(v) > 0, "one or more positive integers"),
-    ("exploration_fraction tau", lambda v: 0 < v <= 1, "in (0, 1]"),
-    ("gamma start_e end_e eval_epsilon", lambda v: v is None or 0 <= v <= 1, "in [0, 1]"),
+CHECKS = [  # (flags, which values are valid given all flags, what a value must be); a flag a script lacks is skipped
+    ("total_timesteps num_envs buffer_size train_frequency", lambda v, a: v > 0, "a positive integer"),
+    ("target_network_frequency eval_episodes", lambda v, a: v > 0, "a positive integer"),
+    ("batch_size", lambda v, a: 0 < v <= a.buffer_size, "in [1, --buffer-size ({buffer_size})]"),
+    ("learning_starts", lambda v, a: v >= a.batch_size, "at least --batch-size ({batch_size})"),
+    ("checkpoint_frequency eval_frequency torch_threads", lambda v, a: v >= 0, "0 or more"),
+    ("learning_rate", lambda v, a: 0 < v < float("inf"), "a positive number"),  # nan fails it too
+    ("seed", lambda v, a: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
+    ("exp_name", lambda v, a: v not in ("", ".", "..") and "/" not in v and "\0" not in v, "a file name (no '/')"),
+    ("hidden_sizes", lambda v, a: len(v) > 0 and min(v) > 0, "one or more positive integers"),
+    ("exploration_fraction tau", lambda v, a: 0 < v <= 1, "in (0, 1]"),
+    ("gamma start_e end_e eval_epsilon", lambda v, a: v is None or 0 <= v <= 1, "in [0, 1]"),
 ]
 # A resume takes RUN_FLAGS from the command line (bf16: dqn_atari.py's), the others from the checkpoint: fixed
-# but for CHANGEABLE (--total-timesteps may be raised).
+# but for CHANGEABLE (--total-timesteps may be raised, W&B turned on or off).
 RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_only", "model_path", "resume"}
 RUN_FLAGS |= {"checkpoint_frequency", "checkpoint_buffer", "torch_deterministic"}
 CHANGEABLE = {"total_timesteps", "eval_frequency", "eval_episodes", "eval_epsilon"}
+CHANGEABLE |= {"track", "wandb_project_name", "wandb_entity"}
 MODEL_FLAGS = {"env_id", "hidden_sizes"}  # a model is evaluated on its env and network (hidden_sizes: the MLP's)
 
 
@@ -470,16 +476,16 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
     values = asdict(args)
     for names, valid, phrase in CHECKS:
         for name in [name for name in names.split() if name in values]:
-            require(valid(values[name]), f"--{name.replace('_', '-')} must be {phrase}, got {values[name]!r}.")
-    require(
-        args.batch_size <= args.buffer_size,
-        f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size}).",
-    )
-    require(
-        args.learning_starts >= args.batch_size,
-        f"--learning-starts ({args.learning_starts}) must be at least --batch-size ({args.batch_size}).",
-    )
+            require(
+                valid(values[name], args),
+                f"--{name.replace('_', '-')} must be {phrase.format(**values)}, got {values[name]!r}.",
+            )
     require(args.model_path or not args.eval_only, "--eval-only needs --model-path, a model saved by --save-model.")
+    if args.track:
+        try:
+            import wandb  # noqa: F401 (only --track needs it)
+        except ImportError:
+            require(False, "--track logs to Weights & Biases, which is not installed: pip install wandb")
     checkpoint = None
     model = None
     if args.eval_only:
@@ -493,8 +499,7 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
         take_lock(run_dir).close()  # refused now if another process trains the run
         step = checkpoint["global_step"]
         if step >= args.total_timesteps:  # nothing to train: the run is left as it is
-            extend = f"{command(run_dir)} --total-timesteps {2 * step}"
-            show(f"{run_dir} is complete at step {step:,}; extend it with: {extend}")
+            show(f"{run_dir} is complete at step {step:,}; extend it with: {command(run_dir, 2 * step)}")
             raise SystemExit(0)
     else:
         too_long = len(run_name_of(args).encode()) + 4 > 255  # a file name's limit, with room for a -999 suffix
@@ -508,11 +513,9 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
 def check_same(args: Args, saved: dict, names: set, whose: str, why: str):
     for name in sorted(names & saved["args"].keys()):
         value = getattr(args, name)
+        same = value == saved["args"][name]
         option = "--" + name.replace("_", "-")
-        require(
-            value == saved["args"][name],
-            f"{option} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).",
-        )
+        require(same, f"{option} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).")
 
 
 def check_memory(buffer_size: int, bytes_per_entry: int):
@@ -523,16 +526,15 @@ def check_memory(buffer_size: int, bytes_per_entry: int):
         available = [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")][0]
     need = buffer_size * bytes_per_entry  # and about 1 GB for torch, the envs and the batches
     fits = max(int((available - 1.5e9) / bytes_per_entry), 0)
+    memory = f"{need / 1e9:.1f} GB of replay memory (+1 GB), but {available / 1e9:.1f} GB are available"
     require(
         need + 1e9 <= available,
-        f"--buffer-size {buffer_size:,} needs {need / 1e9:.1f} GB of replay memory "
-        f"(+1 GB), but {available / 1e9:.1f} GB are available: lower --buffer-size (e.g. --buffer-size {fits}).",
+        f"--buffer-size {buffer_size:,} needs {memory}: lower --buffer-size (e.g. --buffer-size {fits}).",
     )
 
 
 def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
-    """A checkpoint or a model (a run directory: its checkpoint) whose `key` is `expected`, or one sentence.
-    --eval-only takes a model saved by --save-model, a best model or a checkpoint."""
+    """A checkpoint or a model (a run directory: its checkpoint) whose `key` is `expected`, or one sentence."""
     if os.path.isdir(path):
         path = os.path.join(path, "checkpoint.pt")
     require(os.path.exists(path), f"{flag} {path} does not exist.")
@@ -572,6 +574,7 @@ def save_checkpoint(run_dir: str, parts: dict, args: Args, rng, logger, global_s
     state.update(script=SCRIPT, network=NETWORK, args=asdict(args), global_step=global_step)
     state.update(exploration_steps=exploration_steps, recent_returns=list(logger.recent_returns), best=logger.best)
     state.update(rng=rng.bit_generator.state, python_rng=random.getstate(), torch_rng=torch.get_rng_state())
+    state.update(wandb_id=logger.wandb_id)
     if torch.cuda.is_available():
         state["cuda_rng"] = torch.cuda.get_rng_state_all()
     write(os.path.join(run_dir, "checkpoint.pt"), state, f"the checkpoint of step {global_step:,}")
@@ -602,12 +605,12 @@ def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
         torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
     logger.recent_returns.extend(checkpoint["recent_returns"])
     logger.best = checkpoint["best"]
-    global_step = checkpoint["global_step"]
+    logger.wandb_id = checkpoint["wandb_id"]
     learning_starts = args.learning_starts
     if "replay_buffer" not in checkpoint:
-        learning_starts += global_step
+        learning_starts += checkpoint["global_step"]
         show(f"the checkpoint holds no replay memory: it is refilled, and learning resumes at step {learning_starts:,}")
-    return global_step, checkpoint["exploration_steps"], learning_starts
+    return checkpoint["global_step"], checkpoint["exploration_steps"], learning_starts
 
 
 def write(path: str, state: dict, what: str):
@@ -633,32 +636,29 @@ def write(path: str, state: dict, what: str):
 
 
 def take_lock(run_dir: str):
-    """The run directory's lock file, locked for this process until it is closed or the process ends (a kill -9
-    too); one sentence, naming the holder, if another process has it."""
+    """The run's lock, held until it is closed or the process ends (kill -9 too); one sentence if another has it."""
     lock = open(os.path.join(run_dir, ".lock"), "a+")  # noqa: SIM115 (kept open: the lock lasts while it is)
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         lock.seek(0)
-        holder = lock.read()
-        lock.close()
-        require(False, f"{run_dir} is being trained by process {holder}: a run has one process at a time.")
+        require(False, f"{run_dir} is being trained by process {lock.read()}: a run has one process at a time.")
     lock.truncate(0)
     lock.write(str(os.getpid()))
     lock.flush()
     return lock
 
 
-def command(run_dir: str) -> str:
-    """The command that resumes the run, to paste into the shell that started it."""
+def command(run_dir: str, total_timesteps: int = 0) -> str:
+    """The command that resumes the run (and extends it to `total_timesteps`), for the shell that started it."""
     script = sys.argv[0] if os.path.basename(sys.argv[0]) == SCRIPT else SCRIPT
-    return f"python {shlex.quote(script)} --resume {shlex.quote(run_dir)}"
+    extend = f" --total-timesteps {total_timesteps}" if total_timesteps else ""
+    return f"python {shlex.quote(script)} --resume {shlex.quote(run_dir)}{extend}"
 
 
 class Run:
-    """While a run trains: its directory locked, a checkpoint write it was killed in removed, and Ctrl-C, SIGTERM
-    or SIGHUP (a closed terminal) finishing the step, checkpointing and exiting; a second one exits at once.
-    Leaving the block, however it is left, unlocks and puts the handlers from before back."""
+    """While a run trains: its directory locked, and Ctrl-C, SIGTERM or SIGHUP (a closed terminal) checkpointing
+    after the step and exiting; a second one exits at once. Leaving the block puts the handlers from before back."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     signum = 0
@@ -668,7 +668,7 @@ class Run:
 
     def __enter__(self):
         self.lock = take_lock(self.run_dir)
-        if os.path.exists(os.path.join(self.run_dir, "checkpoint.pt.tmp")):
+        if os.path.exists(os.path.join(self.run_dir, "checkpoint.pt.tmp")):  # a write that was killed
             os.remove(os.path.join(self.run_dir, "checkpoint.pt.tmp"))
         self.previous = {sig: signal.signal(sig, self.handle) for sig in self.SIGNALS}
         return self
@@ -690,7 +690,7 @@ class Run:
             show(f"checkpoint written at step {global_step:,}; resume with: {command(self.run_dir)}")
             raise SystemExit(128 + self.signum)
         if args.checkpoint_frequency:
-            extend = f"{command(self.run_dir)} --total-timesteps {2 * args.total_timesteps}"
+            extend = command(self.run_dir, 2 * args.total_timesteps)
             show(f"checkpoint of step {global_step:,} in {self.run_dir}; extend the run with: {extend}")
 
 
@@ -718,8 +718,7 @@ def run_dir_of(resume: str) -> str:
 
 
 def show(line: str, end: str = "\n"):
-    """Prints a line, on a terminal over the progress line. A closed output (a dropped SSH session, a `| head`)
-    drops what is printed from then on, never the run."""
+    """Prints a line, on a terminal over the progress line; a closed output (a `| head`) is dropped, not the run."""
     if sys.stdout.isatty():
         line = "\r\033[K" + line
     try:
@@ -729,18 +728,28 @@ def show(line: str, end: str = "\n"):
 
 
 class Logger:
-    """TensorBoard with CleanRL's tags, the progress line, and the evaluations with the best model."""
+    """TensorBoard (and W&B, with --track) with CleanRL's tags, the progress line, the evaluations and best model."""
 
     def __init__(self, args: Args, run_dir: str):
         self.args = args
         self.run_dir = run_dir
         self.recent_returns = deque(maxlen=20)  # the progress line's mean return
         self.best = {"value": -np.inf, "step": 0}  # the best evaluation so far
+        self.wandb_id = None  # the W&B run, which a resume continues
 
     def open(self, global_step: int, device):
         """The log, from this step on: a resumed run drops what the old one logged after its checkpoint."""
         self.start_time = time.time()
         self.start_step = global_step
+        if self.args.track:  # before the writer, whose scalars W&B then gets too
+            import wandb
+
+            settings = dict(
+                project=self.args.wandb_project_name, entity=self.args.wandb_entity, config=asdict(self.args)
+            )
+            settings.update(name=os.path.basename(self.run_dir), id=self.wandb_id, resume="allow", save_code=True)
+            self.wandb = wandb.init(**settings, sync_tensorboard=True)
+            self.wandb_id = self.wandb.id
         self.writer = SummaryWriter(self.run_dir, purge_step=global_step + 1 if global_step else None)
         resumed = f", resumed at step {global_step:,}" if global_step else ""
         if not global_step:  # the flags, as a table in the TEXT tab (a resumed run has it)
@@ -779,17 +788,12 @@ class Logger:
         total = self.args.total_timesteps
         mean = f"{np.mean(self.recent_returns):9.2f}" if self.recent_returns else "        -"
         minutes, seconds = divmod(round((total - global_step) / max(self.sps(global_step), 1e-9)), 60)
-        hours, minutes = divmod(minutes, 60)
-        width = len(f"{total:,}")
-        line = (
-            f"step {global_step:>{width},}/{total:,} {100 * global_step / total:5.1f}% | "
-            f"{self.sps(global_step):6,.0f} SPS | mean return (last 20) {mean} | "
-            f"ETA {hours:02d}:{minutes:02d}:{seconds:02d}"
-        )
+        eta = f"{minutes // 60:02d}:{minutes % 60:02d}:{seconds:02d}"
+        line = f"step {global_step:,}/{total:,} {100 * global_step / total:5.1f}% | {self.sps(global_step):6,.0f} SPS"
         end = "\n"
         if sys.stdout.isatty() and not final:
             end = ""  # redrawn in place
-        show(line, end)
+        show(f"{line} | mean return (last 20) {mean} | ETA {eta}", end)
 
     def evaluate(self, q_network, global_step: int):
         """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
@@ -800,15 +804,23 @@ class Logger:
             self.writer.add_scalar(f"eval/{tag}", value, global_step)
         if means["episodic_return"] > self.best["value"]:
             self.best = {"value": means["episodic_return"], "step": global_step}
-            model = dict(script=SCRIPT, network=NETWORK, args=asdict(self.args), q_network=q_network.state_dict())
             path = os.path.join(self.run_dir, f"{self.args.exp_name}_best.pt")
-            write(path, {**model, "best": self.best}, f"the best model (step {global_step:,})")
+            write(path, {**model_of(q_network, self.args), "best": self.best}, f"the best model (step {global_step:,})")
+
+    def close(self):
+        self.writer.close()
+        if self.args.track:
+            self.wandb.finish()
+
+
+def model_of(q_network, args: Args) -> dict:
+    return dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict())
 
 
 def save_model(q_network, args: Args, run_dir: str, writer: SummaryWriter):
     """The network, then CleanRL's final evaluation at steps 0, 1, ... (unless --eval-frequency made one)."""
     path = os.path.join(run_dir, f"{args.exp_name}.pt")
-    write(path, dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict()), "the model")
+    write(path, model_of(q_network, args), "the model")
     show(f"model saved to {path}")
     if not args.eval_frequency:
         returns, _ = evaluate(q_network, args, os.path.basename(run_dir))

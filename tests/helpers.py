@@ -1,7 +1,8 @@
-"""What the tests share: running a script as a user does, reading its TensorBoard logs back."""
+"""What the tests share: running a script as a user does, reading its TensorBoard and W&B logs back."""
 
 import glob
 import os
+import struct
 import subprocess
 import sys
 
@@ -37,6 +38,29 @@ def scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def wandb_records(path: str) -> list:
+    """The records of a W&B run file (run-ID.wandb, a LevelDB-style log of protobuf records), in order."""
+    from wandb.proto.wandb_internal_pb2 import Record
+
+    data = open(path, "rb").read()
+    assert data[:4] == b":W&B", f"{path} is not a W&B run file"
+    records = []
+    pos = 7  # after the file's header; then blocks of 32 KiB, each record's pieces with a 7-byte header
+    chunk = b""
+    while pos + 7 <= len(data):
+        left = 32768 - pos % 32768
+        _, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
+        if left < 7 or kind == 0:  # the rest of the block is padding
+            pos += left
+            continue
+        chunk += data[pos + 7 : pos + 7 + length]
+        pos += 7 + length
+        if kind in (1, 4):  # a whole record, or its last piece
+            records.append(Record.FromString(chunk))
+            chunk = b""
+    return records
 
 
 class CountingEnv(gym.Env):

@@ -154,12 +154,12 @@ def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
     [
         (["--env-id", "CartPole-v1"], "CartPole-v1 is not an Atari game: use dqn.py"),
         (["--env-id", "ALE/Breakou-v5"], "unknown Atari environment id 'ALE/Breakou-v5'"),
-        (["--learning-starts", "8"], "--learning-starts (8) must be at least --batch-size (32)"),
+        (["--learning-starts", "8"], "--learning-starts must be at least --batch-size (32), got 8."),
         (["--eval-only", "--model-path", "missing.pt"], "--model-path missing.pt does not exist"),
         (["--learning-rate", "nan"], "--learning-rate must be a positive number"),
         (["--seed", "-3"], "--seed must be in [0, 2**32 - 1]"),
         (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
-        (["--batch-size", "64", "--buffer-size", "32"], "--batch-size (64) must not exceed --buffer-size (32)"),
+        (["--batch-size", "64", "--buffer-size", "32"], "--batch-size must be in [1, --buffer-size (32)], got 64."),
         (["--eval-only"], "--eval-only needs --model-path"),
     ],
 )

@@ -172,8 +172,11 @@ BAD_INPUTS = [
     (["--env-id", "CartPol-v1"], "unknown environment id 'CartPol-v1'"),
     (["--env-id", "Pendulum-v1"], "DQN needs discrete actions"),
     (["--env-id", "ALE/Breakout-v5"], "use dqn_atari.py"),
-    (["--batch-size", "256", "--buffer-size", "100", "--learning-starts", "300"], "must not exceed --buffer-size"),
-    (["--learning-starts", "10"], "--learning-starts (10) must be at least --batch-size (128)"),
+    (
+        ["--batch-size", "256", "--buffer-size", "100", "--learning-starts", "300"],
+        "must be in [1, --buffer-size (100)], got 256.",
+    ),
+    (["--learning-starts", "10"], "--learning-starts must be at least --batch-size (128), got 10."),
     (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
     (["--exploration-fraction", "1.5"], "--exploration-fraction must be in (0, 1]"),
     (["--gamma", "1.01"], "--gamma must be in [0, 1]"),
