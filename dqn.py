@@ -2,31 +2,21 @@
 # Mnih et al. 2015: experience replay, a TD target from a target network, ε-greedy acting.
 # The target network is a copy of the online one, made every N steps.
 #
-# Part 1, to the end of `main`, is DQN: the flags, the network, the replay memory, the
-# algorithm's steps, and `main` with the training loop. Part 2 is run support (checks,
-# loading, checkpoints, interrupts, logging, video), the same in all three scripts: DQN
-# can be read and changed without it. README.md explains the algorithm and the logs.
-import errno
-import fcntl
+# Part 1, to the end of `main`, is DQN: flags, network, replay memory, the
+# algorithm's steps, and `main` with the loop. Part 2 is run support (checks,
+# checkpoints, interrupts, logging, video), the same in the three scripts.
+# README.md explains the algorithm and the logs.
 import itertools
 import os
 import random
-import shlex
-import signal
-import sys
-import threading
-import time
-from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-import cv2
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 SCRIPT = os.path.basename(__file__)
 NETWORK = "mlp"  # saved with each model: a model of another network is refused
@@ -34,20 +24,20 @@ NETWORK = "mlp"  # saved with each model: a model of another network is refused
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT[: -len(".py")]  # the experiment's name, in the run directory's
+    exp_name: str = SCRIPT[: -len(".py")]  # the experiment's name, in the run's
     seed: int = 1  # the seed of python, numpy, torch and the environments
     torch_deterministic: bool = True  # if toggled, cudnn picks deterministic algorithms
     cuda: bool = True  # if toggled, runs on the GPU when there is one
-    torch_threads: int = 1  # torch's CPU threads, 1 is fastest here (0: torch's choice)
+    torch_threads: int = 1  # torch's CPU threads (0: torch's choice)
     track: bool = False  # if toggled, logs to Weights & Biases too
     wandb_project_name: str = "cleanRL"  # the W&B project
     wandb_entity: str | None = None  # the W&B team (None: yours)
     capture_video: bool = False  # if toggled, records episodes to `videos/{run}/`
-    save_model: bool = False  # if toggled, saves `runs/{run}/{exp_name}.pt` at the end
+    save_model: bool = False  # if toggled, saves the network at the end
     eval_episodes: int = 10  # the episodes of an evaluation
-    eval_frequency: int = 0  # the steps between evaluations in training (0: none)
+    eval_frequency: int = 0  # the steps between evaluations (0: none)
     eval_epsilon: float | None = None  # the epsilon of evaluations (None: end_e)
-    eval_only: bool = False  # if toggled, only evaluates the model at `--model-path`
+    eval_only: bool = False  # if toggled, evaluates `--model-path` only
     model_path: str = ""  # a model that `--save-model` saved, or a checkpoint
     checkpoint_frequency: int = 50000  # the steps between checkpoints (0: none)
     checkpoint_buffer: bool = True  # if toggled, checkpoints hold the replay memory
@@ -55,13 +45,13 @@ class Args:
 
     # Algorithm specific arguments
     env_id: str = "CartPole-v1"  # the environment's id
-    total_timesteps: int = 500000  # the environment steps of the run, all envs together
+    total_timesteps: int = 500000  # the env steps of the run, all envs together
     learning_rate: float = 2.5e-4  # Adam's learning rate
     num_envs: int = 1  # the environments stepped together
     buffer_size: int = 10000  # the transitions the replay memory holds
     gamma: float = 0.99  # the discount factor
-    tau: float = 1.0  # the target network's update rate (1: a copy)
-    target_network_frequency: int = 500  # the steps between target network updates
+    tau: float = 1.0  # the target's update rate (1: a copy)
+    target_network_frequency: int = 500  # the steps between target updates
     batch_size: int = 128  # the transitions in a minibatch
     start_e: float = 1.0  # epsilon at the start
     end_e: float = 0.05  # epsilon at the end of its schedule
@@ -138,7 +128,7 @@ def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
 def select_actions(q_network, obs, epsilon: float, n_actions: int, rng, device):
     """ε-greedy: a random action with probability ε, else argmax_a Q(obs, a)."""
     explore = rng.random(len(obs)) < epsilon
-    if explore.all():  # while ε is high, most steps need no forward pass
+    if explore.all():  # while ε is high, most steps need no forward
         return rng.integers(n_actions, size=len(obs))
     obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
     with torch.no_grad():
@@ -150,7 +140,7 @@ def select_actions(q_network, obs, epsilon: float, n_actions: int, rng, device):
 
 def td_update(q_network, target_network, optimizer, batch, gamma, double_dqn):
     obs, actions, rewards, next_obs, dones = batch
-    # The TD target is a fixed regression label: no gradient flows into it.
+    # The TD target is a fixed label: no gradient flows into it.
     with torch.no_grad():
         next_q_values = target_network(next_obs)
         if double_dqn:
@@ -225,9 +215,9 @@ def check_env(args: Args):
 
 @torch.no_grad()
 def evaluate(q_network, args: Args, run_name: str):
-    """Plays `eval_episodes` episodes on an env and a generator of its own: the returns, and
-    the eval/ means. q_estimate - discounted_return, the mean max_a Q(s, a) over the states
-    visited minus the mean G = Σ γ^k r that followed them, is the overestimation."""
+    """Plays `eval_episodes` episodes on an env of its own: the returns, and the eval/
+    means. q_estimate - discounted_return (mean max_a Q(s, a) minus the mean
+    G = Σ γ^k r that followed s) is the overestimation."""
     envs = make_envs(args, f"{run_name}-eval", 1)
     rng = np.random.default_rng(args.seed + 100)
     epsilon = args.end_e if args.eval_epsilon is None else args.eval_epsilon
@@ -266,14 +256,15 @@ def evaluate(q_network, args: Args, run_name: str):
     envs.close()
     mean = f"{np.mean(returns):.2f} ± {np.std(returns):.2f}"
     show(f"eval: mean return {mean} over {len(returns)} episodes: {[round(r, 2) for r in returns]}")
-    tags = dict(episodic_return=returns, episodic_length=lengths, q_estimate=estimates, discounted_return=discounted)
+    tags = dict(episodic_return=returns, episodic_length=lengths)
+    tags.update(q_estimate=estimates, discounted_return=discounted)
     means = {tag: float(np.mean(x)) if x else float("nan") for tag, x in tags.items()}
     return returns, means
 
 
 # ---------------- main: set up, then the loop
 def main(args: Args):
-    obs_space, act_space, checkpoint, model = check_and_load(args, check_env, ReplayBuffer.bytes_per_entry)
+    obs_space, act_space, checkpoint, model = check_and_load(args, check_env, ReplayBuffer)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -282,7 +273,7 @@ def main(args: Args):
     if args.torch_threads:
         torch.set_num_threads(args.torch_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    rng = np.random.default_rng(args.seed)  # exploration and minibatch sampling
+    rng = np.random.default_rng(args.seed)  # for exploration and minibatches
 
     q_network = QNetwork(obs_space.shape[0], act_space.n, args.hidden_sizes).to(device)
     if args.eval_only:
@@ -300,15 +291,15 @@ def main(args: Args):
     global_step = 0
     exploration_steps = args.exploration_fraction * args.total_timesteps
     learning_starts = args.learning_starts
-    logger = Logger(args, run_dir)  # TensorBoard, progress line, evaluations
+    logger = Logger(args, run_dir)  # TensorBoard, progress, evaluations
     if args.resume:
         global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, args)
     checkpoint = None  # lets the memory-mapped file go
 
-    with Run(run_dir) as run:  # locks the run; Ctrl-C, SIGTERM, SIGHUP: a checkpoint
+    with Run(run_dir) as run:  # locked; Ctrl-C: a checkpoint, then exit
         logger.open(global_step, device)
         obs, _ = envs.reset(seed=args.seed + global_step)  # seeded apart on a resume
-        autoreset = np.zeros(args.num_envs, dtype=bool)  # which envs this step resets
+        autoreset = np.zeros(args.num_envs, dtype=bool)  # the envs this step resets
         loss = None
         q_values = None
         for global_step in range(global_step + args.num_envs, args.total_timesteps + args.num_envs, args.num_envs):
@@ -322,8 +313,8 @@ def main(args: Args):
             # one's last transition has done=0, so that it bootstraps.
             replay_buffer.add(obs, actions, rewards, next_obs, terminations, autoreset)
             autoreset = terminations | truncations
-            # For an env that has just ended, next_obs is its last observation,
-            # not a reset one: the next step ignores the action it gets.
+            # An env that has just ended shows its last observation: the
+            # next step resets it and ignores its action.
             obs = next_obs
             logger.episodes(infos, global_step)
 
@@ -346,13 +337,27 @@ def main(args: Args):
         save_model(q_network, args, run_dir, logger.writer)
     logger.close()
     run.exit(args, global_step)
-    return dict(run_dir=run_dir, **parts)  # for tests and notebooks that call main()
+    return dict(run_dir=run_dir, **parts)  # for tests and notebooks
 
 
 # ================================================================ part 2: run support
 # The same text in dqn.py, dqn_polyak.py and dqn_atari.py (benchmark/sync_part2.py copies it from dqn.py):
 # input checks, loading, checkpoints, interrupts, logging and video. What differs between the scripts
-# (SCRIPT, NETWORK, Args, check_env, the replay memory) is defined in part 1.
+# (SCRIPT, NETWORK, Args, check_env, the replay memory) is defined in part 1; its imports are here.
+import errno
+import fcntl
+import shlex
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import asdict
+
+import cv2
+from torch.utils.tensorboard import SummaryWriter
+
+
 def require(condition, message: str):
     """Unless the condition holds, stops the script with one sentence."""
     if not condition:
@@ -381,7 +386,7 @@ CHANGEABLE |= {"track", "wandb_project_name", "wandb_entity"}
 MODEL_FLAGS = {"env_id", "hidden_sizes"}  # a model is evaluated on its env and network (hidden_sizes: the MLP's)
 
 
-def check_and_load(args: Args, check_env, bytes_per_entry):
+def check_and_load(args: Args, check_env, memory_class):
     """One sentence for a bad input, before anything is made; the env's spaces, the checkpoint and the model."""
     values = asdict(args)
     for names, valid, phrase in CHECKS:
@@ -416,7 +421,7 @@ def check_and_load(args: Args, check_env, bytes_per_entry):
         require(not too_long, "--exp-name is too long: the run directory's name would pass 255 bytes.")
     obs_space, act_space = check_env(args)
     if not args.eval_only:
-        check_memory(args.buffer_size, bytes_per_entry(obs_space.shape))
+        check_memory(args.buffer_size, memory_class.bytes_per_entry(obs_space.shape))
     return obs_space, act_space, checkpoint, model
 
 
@@ -515,7 +520,7 @@ def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
         torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
     logger.recent_returns.extend(checkpoint["recent_returns"])
     logger.best = checkpoint["best"]
-    logger.wandb_id = checkpoint["wandb_id"]
+    logger.wandb_id = checkpoint.get("wandb_id")
     learning_starts = args.learning_starts
     if "replay_buffer" not in checkpoint:
         learning_starts += checkpoint["global_step"]
