@@ -391,10 +391,8 @@ def check_and_load(args: Args, check_env, memory_class):
     values = asdict(args)
     for names, valid, phrase in CHECKS:
         for name in [name for name in names.split() if name in values]:
-            require(
-                valid(values[name], args),
-                f"--{name.replace('_', '-')} must be {phrase.format(**values)}, got {values[name]!r}.",
-            )
+            message = f"--{name.replace('_', '-')} must be {phrase.format(**values)}, got {values[name]!r}."
+            require(valid(values[name], args), message)
     require(args.model_path or not args.eval_only, "--eval-only needs --model-path, a model saved by --save-model.")
     if args.track:
         try:
@@ -442,10 +440,8 @@ def check_memory(buffer_size: int, bytes_per_entry: int):
     need = buffer_size * bytes_per_entry  # and about 1 GB for torch, the envs and the batches
     fits = max(int((available - 1.5e9) / bytes_per_entry), 0)
     memory = f"{need / 1e9:.1f} GB of replay memory (+1 GB), but {available / 1e9:.1f} GB are available"
-    require(
-        need + 1e9 <= available,
-        f"--buffer-size {buffer_size:,} needs {memory}: lower --buffer-size (e.g. --buffer-size {fits}).",
-    )
+    lower = f"lower --buffer-size (e.g. --buffer-size {fits})"
+    require(need + 1e9 <= available, f"--buffer-size {buffer_size:,} needs {memory}: {lower}.")
 
 
 def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
@@ -572,8 +568,8 @@ def command(run_dir: str, total_timesteps: int = 0) -> str:
 
 
 class Run:
-    """While a run trains: its directory locked, and Ctrl-C, SIGTERM or SIGHUP (a closed terminal) checkpointing
-    after the step and exiting; a second one exits at once. Leaving the block puts the handlers from before back."""
+    """While a run trains: its directory locked; Ctrl-C, SIGTERM or SIGHUP (a closed terminal) checkpoints after
+    the step and exits, a second one at once. Leaving the block unlocks and puts the handlers from before back."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     signum = 0

@@ -38,7 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from machine import machine  # benchmark/machine.py, beside this script
 from plot import CLEANRL  # CleanRL's published results, by (env, experiment)
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tb import events, values  # benchmark/tb.py: the TensorBoard reader
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -135,17 +135,11 @@ def timed_run(
     return seconds, run_dir
 
 
-def scalars(run_dir: str, tag: str) -> list:
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return acc.Scalars(tag) if tag in acc.Tags()["scalars"] else []
-
-
 def learning_sps(run_dir: str, learning_starts: int, tag: str = "charts/SPS") -> float:
     """Steps per second between the first and last `tag` points past learning_starts + 1000 (ours and CleanRL
     log charts/SPS every 100 steps while learning, SB3 rollout/ep_rew_mean every 4 episodes; the first thousand
     steps are left to warm up)."""
-    points = [(e.step, e.wall_time) for e in scalars(run_dir, tag) if e.step > learning_starts + 1000]
+    points = [(e.step, e.wall_time) for e in events(run_dir).get(tag, []) if e.step > learning_starts + 1000]
     return (points[-1][0] - points[0][0]) / (points[-1][1] - points[0][1])
 
 
@@ -225,7 +219,7 @@ def returns(cli, out):
             with open(done, "w") as f:
                 f.write(f"{run_dir}\n{seconds:.1f}\n")
         run_dir, seconds = open(done).read().split()
-        return job, [e.value for e in scalars(run_dir, "charts/episodic_return")][-20:], float(seconds)
+        return job, values(run_dir, "charts/episodic_return")[-20:], float(seconds)
 
     with ThreadPoolExecutor(cli.workers) as pool:
         finals = {job: (np.mean(last), seconds) for job, last, seconds in pool.map(one, jobs)}
@@ -268,7 +262,7 @@ def atari_returns(cli, out):
             with open(done, "w") as f:
                 f.write(f"{run_dir}\n{seconds:.1f}\n")
         run_dir, seconds = open(done).read().split()
-        episodes = [e.value for e in scalars(run_dir, "charts/episodic_return")]
+        episodes = values(run_dir, "charts/episodic_return")
         return program, episodes, float(seconds)
 
     with ThreadPoolExecutor(2) as pool:

@@ -1,9 +1,13 @@
-"""Runs a grid of experiments, scripts × env ids × seeds, as ordinary command lines, N at a time.
+"""Runs a grid of experiments, scripts × variants × env ids × seeds, as ordinary command lines, N at a time.
 
     python benchmark/run_grid.py --scripts dqn.py dqn_polyak.py \\
         --envs CartPole-v1 Acrobot-v1 MountainCar-v0 --seeds 1 2 3 --workers 2
     python benchmark/run_grid.py --scripts dqn_atari.py --envs BreakoutNoFrameskip-v4 --seeds 1 \\
         --flags="--total-timesteps 200000 --bf16" --workers 1 --threads 2
+    python benchmark/run_grid.py --variant dqn= --variant "double_dqn=--double-dqn" --flags="--eval-frequency 10000"
+
+--variant NAME=FLAGS (repeated) crosses the grid with variants: a variant's runs get its FLAGS after --flags,
+and --exp-name NAME, so that each variant's runs are told apart (in runs/, by plot.py, in TensorBoard).
 
 Each run is `python SCRIPT --env-id ENV --seed SEED FLAGS...` started in --root (default: the repo's
 root), so it logs to --root/runs/ like any run; each worker process gets OMP_NUM_THREADS=--threads.
@@ -33,7 +37,7 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tb import events  # benchmark/tb.py: the TensorBoard reader
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -53,14 +57,24 @@ def existing_run(root: str, env_id: str, exp_name: str, seed: int):
 
 
 def steps_logged(run_dir: str) -> int:
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 1})
-    acc.Reload()
-    return acc.Scalars("charts/SPS")[-1].step if "charts/SPS" in acc.Tags()["scalars"] else 0
+    sps = events(run_dir, keep=1).get("charts/SPS")
+    return sps[-1].step if sps else 0
 
 
-def exp_name(opts, script: str) -> str:
-    flags = shlex.split(opts.flags)
-    return flags[flags.index("--exp-name") + 1] if "--exp-name" in flags else script[:-3]
+def flags_of(job, opts) -> list[str]:
+    """The run's flags: --flags, then its variant's flags and name."""
+    _, (variant, variant_flags), _, _ = job
+    return shlex.split(opts.flags) + shlex.split(variant_flags) + (["--exp-name", variant] if variant else [])
+
+
+def exp_name(job, opts) -> str:
+    flags = flags_of(job, opts)
+    return flags[flags.index("--exp-name") + 1] if "--exp-name" in flags else job[0][:-3]
+
+
+def describe(job) -> str:
+    script, (variant, _), env_id, seed = job
+    return f"{script}{' ' + variant if variant else ''} {env_id} seed {seed}"
 
 
 def run_log(root: str, env_id: str, exp: str, seed: int) -> str:
@@ -68,17 +82,17 @@ def run_log(root: str, env_id: str, exp: str, seed: int) -> str:
 
 
 def complete(job, opts) -> bool:
-    script, env_id, seed = job
-    run_dir = existing_run(opts.root, env_id, exp_name(opts, script), seed)
-    return bool(run_dir) and steps_logged(run_dir) >= total_steps(script, shlex.split(opts.flags))
+    script, _, env_id, seed = job
+    run_dir = existing_run(opts.root, env_id, exp_name(job, opts), seed)
+    return bool(run_dir) and steps_logged(run_dir) >= total_steps(script, flags_of(job, opts))
 
 
 def run(job, opts):
-    script, env_id, seed = job
-    flags = shlex.split(opts.flags)
-    exp = exp_name(opts, script)
+    script, _, env_id, seed = job
+    flags = flags_of(job, opts)
+    exp = exp_name(job, opts)
     run_dir = existing_run(opts.root, env_id, exp, seed)
-    name = f"{script} {env_id} seed {seed}"
+    name = describe(job)
     cmd = [sys.executable, os.path.join(ROOT, script), "--env-id", env_id, "--seed", str(seed), *flags]
     if complete(job, opts):
         print(f"{name}: complete, skipped ({os.path.relpath(run_dir, opts.root)})", flush=True)
@@ -126,6 +140,7 @@ def slurm(jobs, opts) -> int:
         "--seeds",
         *map(str, opts.seeds),
         f"--flags={opts.flags}",
+        *[f"--variant={variant}" for variant in opts.variant or []],
         "--threads",
         str(opts.threads),
         "--root",
@@ -145,7 +160,7 @@ def slurm(jobs, opts) -> int:
             "# Task i does for run i what the local backend does: skips it if complete, resumes it from its\n"
             "# checkpoint, else runs it. So `sbatch THIS_FILE` again finishes what is left.\n"
         )
-        f.writelines(f"#   task {i}: {script} {env_id} seed {seed}\n" for i, (script, env_id, seed) in enumerate(jobs))
+        f.writelines(f"#   task {i}: {describe(job)}\n" for i, job in enumerate(jobs))
         f.writelines(f"#SBATCH {option}\n" for option in options)
         if opts.sbatch_args:
             f.write(f"#SBATCH {opts.sbatch_args}\n")
@@ -176,10 +191,10 @@ def slurm(jobs, opts) -> int:
         f"({len(jobs) - len(failed)} of {len(jobs)} in the grid)"
     )
     for i in failed:
-        script, env_id, seed = jobs[i]
+        _, _, env_id, seed = jobs[i]
         print(
-            f"  FAILED: {script} {env_id} seed {seed}: task log {folder}/{job_id}_{i}.log, run log "
-            f"{run_log(opts.root, env_id, exp_name(opts, script), seed)}"
+            f"  FAILED: {describe(jobs[i])}: task log {folder}/{job_id}_{i}.log, run log "
+            f"{run_log(opts.root, env_id, exp_name(jobs[i], opts), seed)}"
         )
     return 1 if failed else 0
 
@@ -190,6 +205,12 @@ def main():
     parser.add_argument("--envs", nargs="+", default=["CartPole-v1"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--flags", default="", help='extra flags for every run, one string: --flags="--no-cuda"')
+    parser.add_argument(
+        "--variant",
+        action="append",
+        metavar="NAME=FLAGS",
+        help='a variant, its runs named NAME and given FLAGS: --variant "double_dqn=--double-dqn"; repeat it for more',
+    )
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (local backend)")
     parser.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS of each run (and its Slurm CPUs)")
     parser.add_argument("--root", default=ROOT, help="the directory the runs start in (their runs/ is there)")
@@ -202,7 +223,19 @@ def main():
     parser.add_argument("--task", type=int, help=argparse.SUPPRESS)  # a Slurm array task: run i of the grid
     opts = parser.parse_args()
     opts.root = os.path.abspath(opts.root)
-    jobs = [(script, env_id, seed) for script in opts.scripts for env_id in opts.envs for seed in opts.seeds]
+    given = [tuple(variant.split("=", 1)) for variant in opts.variant or []]
+    if any(len(variant) != 2 or not variant[0] for variant in given):
+        fail("--variant takes NAME=FLAGS, e.g. --variant double_dqn=--double-dqn (dqn= for none).")
+    variants = given or [(None, "")]
+    jobs = [
+        (script, variant, env_id, seed)
+        for script in opts.scripts
+        for variant in variants
+        for env_id in opts.envs
+        for seed in opts.seeds
+    ]
+    if opts.variant and len(opts.scripts) > 1:
+        fail("--variant names the runs of one script: give one of --scripts, or run the grid once per script.")
     if opts.task is not None:
         sys.exit(0 if run(jobs[opts.task], opts) else 1)
     if opts.backend == "slurm":

@@ -9,10 +9,11 @@ and whether they are identical, else the first step where they differ. Wall-cloc
 left out. Exits 1 if any compared tag differs.
 """
 
+import argparse
 import os
 import sys
 
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tb import scalars  # benchmark/tb.py: the TensorBoard reader
 
 TAGS = (
     "charts/episodic_return",
@@ -24,19 +25,14 @@ TAGS = (
 )
 
 
-def scalars(run_dir: str) -> dict:
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-
-
 def main():
-    if len(sys.argv) != 3:
-        sys.exit(__doc__)
-    for run_dir in sys.argv[1:]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dirs", nargs=2, metavar="RUN_DIR", help="two run directories (runs/ENV__EXP__SEED__TIME)")
+    opts = parser.parse_args()
+    for run_dir in opts.run_dirs:
         if not os.path.isdir(run_dir):
-            sys.exit(f"same_logs.py: {run_dir} is not a run directory (runs/ENV__EXP__SEED__TIME)")
-    a, b = scalars(sys.argv[1]), scalars(sys.argv[2])
+            sys.exit(f"same_logs.py: error: {run_dir} is not a run directory (runs/ENV__EXP__SEED__TIME)")
+    a, b = scalars(opts.run_dirs[0]), scalars(opts.run_dirs[1])
     differ = False
     for tag in TAGS:
         if tag not in a and tag not in b:

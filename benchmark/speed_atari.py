@@ -20,7 +20,7 @@ import sys
 import time
 
 from machine import machine  # benchmark/machine.py, beside this script
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tb import events  # benchmark/tb.py: the TensorBoard reader
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -44,9 +44,7 @@ print(f"{{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.2f}} {{buffe
 
 
 def phase_sps(run_dir: str, learning_starts: int):
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    points = [(e.step, e.wall_time) for e in acc.Scalars("charts/SPS")]
+    points = [(e.step, e.wall_time) for e in events(run_dir)["charts/SPS"]]
 
     def sps(lo, hi):
         inside = [(s, w) for s, w in points if lo <= s <= hi]

@@ -18,15 +18,13 @@ import sys
 import time
 
 from machine import machine  # benchmark/machine.py, beside this script
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tb import events, values  # benchmark/tb.py: the TensorBoard reader
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def last_returns(run_dir: str, n: int = 20) -> list[float]:
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return [e.value for e in acc.Scalars("charts/episodic_return")][-n:]
+    return values(run_dir, "charts/episodic_return")[-n:]
 
 
 def main():
@@ -62,9 +60,7 @@ def main():
         subprocess.run(cmd, cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - start
         run_dir = max(glob.glob(os.path.join(work, "runs", "*")), key=os.path.getmtime)  # the newest: this run
-        acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-        acc.Reload()
-        steps = acc.Scalars("charts/SPS")[-1].step
+        steps = events(run_dir)["charts/SPS"][-1].step
         returns = last_returns(run_dir)
         results.append((wall, steps / wall, sum(returns) / len(returns)))
         print(

@@ -8,9 +8,10 @@ import sys
 
 import gymnasium as gym
 import numpy as np
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from tb import scalars  # noqa: E402, F401 (benchmark/tb.py, the TensorBoard reader the tools use; tests import it from here)
 
 
 def run_script(script: str, *flags: str, cwd, timeout: float = 600, check: bool = True):
@@ -31,13 +32,6 @@ def run_script(script: str, *flags: str, cwd, timeout: float = 600, check: bool 
 
 def run_dirs(cwd) -> list[str]:
     return sorted(glob.glob(os.path.join(str(cwd), "runs", "*")), key=os.path.getmtime)
-
-
-def scalars(run_dir: str) -> dict[str, list[tuple[int, float]]]:
-    """Every scalar tag of a run as (step, value) pairs, read with tensorboard's own reader."""
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
 def wandb_records(path: str) -> list:

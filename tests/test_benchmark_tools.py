@@ -64,3 +64,29 @@ def test_grid_runs_skips_complete_runs_and_plots(tmp_path):
     for name in ("CartPole-v1_steps.png", "CartPole-v1_time.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10000
+
+
+def test_grid_variants_name_their_runs_and_plot_tells_labelled_folders_apart(tmp_path):
+    """--variant NAME=FLAGS: each variant's runs get its flags and --exp-name NAME; plot.py LABEL=DIR --tag TAG
+    tabulates any tag, the experiments prefixed with the label."""
+    runner = [sys.executable, os.path.join(ROOT, "benchmark", "run_grid.py"), "--seeds", "1", "--root", str(tmp_path)]
+    runner += ["--variant", "short=", "--variant", "long=--total-timesteps 400"]
+    runner += ["--flags=--total-timesteps 300 --learning-starts 200 --batch-size 32 --no-cuda"]
+    proc = subprocess.run(runner, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "2 of 2 runs complete" in proc.stdout, proc.stdout + proc.stderr
+    runs = {d.split("__")[1]: str(tmp_path / "runs" / d) for d in os.listdir(tmp_path / "runs") if "__1__" in d}
+    assert sorted(runs) == ["long", "short"]  # the variant's flags come after --flags: the later one counts
+    assert [max(step for step, _ in scalars(runs[name])["charts/SPS"]) for name in ("short", "long")] == [300, 400]
+
+    out = tmp_path / "plots"
+    plot = [sys.executable, os.path.join(ROOT, "benchmark", "plot.py"), f"here={tmp_path / 'runs'}", "--out", str(out)]
+    proc = subprocess.run(
+        [*plot, "--tag", "charts/epsilon", "--last", "2"], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = [line.split(" | ") for line in (out / "results_charts_epsilon.md").read_text().splitlines()[2:]]
+    for _, exp, _, final, _ in rows:
+        epsilons = [v for _, v in scalars(runs[exp.removeprefix("here/")])["charts/epsilon"]][-2:]
+        assert final == f"{np.mean(epsilons):.2f} ± 0.00"
+    assert sorted(row[1] for row in rows) == ["here/long", "here/short"]
+    assert (out / "CartPole-v1_charts_epsilon_steps.png").read_bytes()[:4] == b"\x89PNG"

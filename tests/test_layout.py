@@ -50,3 +50,13 @@ def test_dqn_polyak_differs_from_dqn_only_by_the_variant():
     ]
     assert len(changed) <= 12, changed  # the header, tau's default, target_network_frequency, the update's place
     assert any("tau: float = 0.05" in line for line in changed)
+
+
+def test_one_tensorboard_reader_serves_the_tools_and_the_tests():
+    """benchmark/tb.py is the one place that reads TensorBoard's event files; the tools and tests import it."""
+    readers = []
+    for folder in ("benchmark", "tests"):
+        for name in sorted(os.listdir(os.path.join(ROOT, folder))):
+            if name.endswith(".py") and "EventAccumulator" + "(" in open(os.path.join(ROOT, folder, name)).read():
+                readers.append(f"{folder}/{name}")
+    assert readers == ["benchmark/tb.py"]
