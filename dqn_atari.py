@@ -36,7 +36,7 @@ class Args:
     track: bool = False  # if toggled, logs to Weights & Biases too
     wandb_project_name: str = "cleanRL"  # the W&B project
     wandb_entity: str | None = None  # the W&B team (None: yours)
-    bf16: bool = False  # if toggled, gradient steps compute in bfloat16 (README's Speed)
+    bf16: bool = False  # if toggled, gradient steps compute in bfloat16 (docs/speed.md)
     capture_video: bool = False  # if toggled, records episodes to `videos/{run}/`
     save_model: bool = False  # if toggled, saves the network at the end
     eval_episodes: int = 10  # the games of an evaluation

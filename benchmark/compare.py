@@ -4,7 +4,7 @@
     python benchmark/compare.py --what speed --pairs 5 --cartpole-steps 100000 --envs cartpole --no-sb3
     python benchmark/compare.py --what speed --before HEAD~3 --envs cartpole   # our scripts at a revision too
     python benchmark/compare.py --what returns     # CartPole-v1, Acrobot-v1, MountainCar-v0, seeds 1-3, 500k steps
-    python benchmark/compare.py --what atari-returns   # Breakout, seed 1, README's 250k-step schedule (~75 min)
+    python benchmark/compare.py --what atari-returns   # Breakout, seed 1, docs/results.md's 250k-step schedule (~75 min)
 
 The references are installed by this script from the package registry, the first time, into the git-ignored
 benchmark/.venvs/cleanrl-1.2.0: CleanRL 1.2.0 (`--no-deps --ignore-requires-python`: it declares Python < 3.11)
@@ -20,7 +20,7 @@ torch's default threads. Each run's wall time (the whole process, start-up inclu
 (from the wall-clock times of the runs' own TensorBoard points), and the median ratios over the rounds.
 returns: both programs on the classic-control grid with their defaults, two runs at a time, then each run's
 final return (the mean of its last 20 episodes), mean ± std over seeds, beside CleanRL's published figure.
-atari-returns: both programs' dqn_atari.py on Breakout, seed 1, with the same flags (README's 250k-step schedule,
+atari-returns: both programs' dqn_atari.py on Breakout, seed 1, with the same flags (docs/results.md's 250k-step schedule,
 fp32 since CleanRL has no bf16), both at once with one thread each; the mean of the last 100 episodes.
 Outputs go to benchmark/results/compare_{speed,returns,atari_returns}.txt; run on an otherwise idle machine.
 """

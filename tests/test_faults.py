@@ -110,14 +110,21 @@ def test_the_suggested_buffer_size_can_be_pasted(script, tmp_path, monkeypatch):
     assert mod.parse_args(["--buffer-size", suggested]).buffer_size == int(suggested) > 0
 
 
-def test_requirements_pin_everything_they_pull_in():
+@pytest.mark.parametrize("files", [["requirements.txt"], ["requirements.txt", "requirements-dev.txt"]])
+def test_requirements_pin_everything_they_pull_in(files):
     """Every package the pinned ones require (with the markers of this Python) is pinned too, at the version
-    installed here: a fresh `pip install -r requirements.txt` gets exactly the tested versions."""
+    installed here: a fresh `pip install -r requirements.txt` (or -dev.txt, which includes it) gets exactly the
+    tested versions. The user's requirements.txt holds what the scripts need, not wandb nor the tests' tools."""
     pins = {}
-    for line in open(os.path.join(ROOT, "requirements.txt")):
-        if line.strip() and not line.startswith("#"):
-            name, version = line.split("==")
-            pins[re.sub(r"[-_.]+", "-", name.strip().lower())] = version.strip()
+    for file in files:
+        for line in open(os.path.join(ROOT, file)):
+            if line.strip() and not line.startswith(("#", "-r ")):
+                name, version = line.split("==")
+                pins[re.sub(r"[-_.]+", "-", name.strip().lower())] = version.strip()
+    if files == ["requirements.txt"]:
+        assert not pins.keys() & {"wandb", "pytest", "ruff", "matplotlib"}
+    else:
+        assert "-r requirements.txt\n" in open(os.path.join(ROOT, "requirements-dev.txt")).readlines()
     missing, todo, seen = set(), list(pins), set()
     while todo:
         name = todo.pop()
