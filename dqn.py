@@ -655,11 +655,16 @@ class Logger:
         if self.args.track:  # before the writer, whose scalars W&B then gets too
             import wandb
 
-            settings = dict(
-                project=self.args.wandb_project_name, entity=self.args.wandb_entity, config=asdict(self.args)
+            self.wandb = wandb.init(
+                project=self.args.wandb_project_name,
+                entity=self.args.wandb_entity,
+                sync_tensorboard=True,
+                config=asdict(self.args),
+                name=os.path.basename(self.run_dir),
+                save_code=True,
+                id=self.wandb_id,  # None: a new run; a resumed run's: that run, continued
+                resume="allow",
             )
-            settings.update(name=os.path.basename(self.run_dir), id=self.wandb_id, resume="allow", save_code=True)
-            self.wandb = wandb.init(**settings, sync_tensorboard=True)
             self.wandb_id = self.wandb.id
         self.writer = SummaryWriter(self.run_dir, purge_step=global_step + 1 if global_step else None)
         resumed = f", resumed at step {global_step:,}" if global_step else ""
