@@ -705,11 +705,13 @@ class Logger:
         mean = f"{np.mean(self.recent_returns):9.2f}" if self.recent_returns else "        -"
         minutes, seconds = divmod(round((total - global_step) / max(self.sps(global_step), 1e-9)), 60)
         eta = f"{minutes // 60:02d}:{minutes % 60:02d}:{seconds:02d}"
-        line = f"step {global_step:,}/{total:,} {100 * global_step / total:5.1f}% | {self.sps(global_step):6,.0f} SPS"
+        width = len(f"{total:,}")  # the step right-aligned: the columns stay put
+        line = f"step {global_step:>{width},}/{total:,} {100 * global_step / total:5.1f}%"
+        line += f" | {self.sps(global_step):6,.0f} SPS | mean return (last 20) {mean} | ETA {eta}"
         end = "\n"
         if sys.stdout.isatty() and not final:
             end = ""  # redrawn in place
-        show(f"{line} | mean return (last 20) {mean} | ETA {eta}", end)
+        show(line, end)
 
     def evaluate(self, q_network, global_step: int):
         """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
