@@ -121,7 +121,11 @@ def main():
         for env_id, exp_name, seed, run_dir in find_runs([folder]):
             if (opts.envs and env_id not in opts.envs) or (opts.exps and exp_name not in opts.exps):
                 continue
-            data[env_id][f"{label}/{exp_name}" if label else exp_name][seed] = curve(run_dir, opts.tag)
+            steps, seconds, values = curve(run_dir, opts.tag)
+            if len(values):  # a run that never logged the tag (eval/ without --eval-frequency) is left out
+                data[env_id][f"{label}/{exp_name}" if label else exp_name][seed] = (steps, seconds, values)
+    if not data:
+        raise SystemExit(f"plot.py: error: no run under {' '.join(opts.paths)} logged {opts.tag}.")
     rows = [
         f"| env | script | seeds | final {opts.tag} (mean ± std of last-{opts.last} means) | CleanRL (published) |",
         "|---|---|---|---|---|",
