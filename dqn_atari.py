@@ -3,10 +3,11 @@
 # (a copy of the online one every `target_network_frequency` steps) and ε-greedy acting.
 # The replay memory stores each frame once (7 GB for 1M transitions), not four times.
 #
-# Part 1, to the end of `main`, is DQN: flags, network, replay memory, the
-# algorithm's steps, and `main` with the loop. Part 2 is run support (checks,
-# checkpoints, interrupts, logging, video), the same in the three scripts.
-# README.md explains the algorithm and the logs.
+# Part 1, to the end of `main`, is DQN: the flags with their checks, the network, the replay
+# memory, the algorithm's steps, and `main` with the loop. Part 2 is run support (checks,
+# checkpoints, interrupts, logging, video), the same text in the three scripts: it works from
+# what part 1 declares, so a change to DQN is made in part 1 alone. README.md explains the
+# algorithm and the logs.
 import itertools
 import os
 import random
@@ -21,32 +22,31 @@ import torch.nn.functional as F
 import tyro
 
 SCRIPT = os.path.basename(__file__)
-NETWORK = "nature_cnn"  # saved with each model: a model of another network is refused
 STACK = 4  # the frames in an observation
 gym.register_envs(ale_py)
 
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT[: -len(".py")]  # the experiment's name, in the run's
+    exp_name: str = SCRIPT[: -len(".py")]  # the experiment's name, the second part of the run directory's name
     seed: int = 1  # the seed of python, numpy, torch and the environments
-    torch_deterministic: bool = True  # if toggled, cudnn picks deterministic algorithms
-    cuda: bool = True  # if toggled, runs on the GPU when there is one
-    torch_threads: int = 0  # torch's CPU threads (0: torch's choice, one per core: fastest)
-    track: bool = False  # if toggled, logs to Weights & Biases too
+    torch_deterministic: bool = True  # cudnn picks deterministic algorithms (--no-torch-deterministic: the fastest)
+    cuda: bool = True  # runs on the GPU when there is one (--no-cuda: on the CPU)
+    torch_threads: int = 0  # torch's CPU threads (0: torch's choice, one per core: the fastest)
+    track: bool = False  # logs to Weights & Biases too
     wandb_project_name: str = "cleanRL"  # the W&B project
-    wandb_entity: str | None = None  # the W&B team (None: yours)
-    bf16: bool = False  # if toggled, gradient steps compute in bfloat16 (docs/speed.md)
-    capture_video: bool = False  # if toggled, records episodes to `videos/{run}/`
-    save_model: bool = False  # if toggled, saves the network at the end
+    wandb_entity: str | None = None  # the W&B team (None: your account)
+    bf16: bool = False  # gradient steps compute in bfloat16, the weights stay float32 (docs/speed.md)
+    capture_video: bool = False  # records episodes of the first environment to `videos/{run}/`
+    save_model: bool = False  # at the end, evaluates the network and saves it to `runs/{run}/{exp_name}.pt`
     eval_episodes: int = 10  # the games of an evaluation
-    eval_frequency: int = 0  # the steps between evaluations (0: none)
+    eval_frequency: int = 0  # the steps between evaluations during training (0: none)
     eval_epsilon: float | None = None  # the epsilon of evaluations (None: end_e)
-    eval_only: bool = False  # if toggled, evaluates `--model-path` only
-    model_path: str = ""  # a model that `--save-model` saved, or a checkpoint
-    checkpoint_frequency: int = 250000  # the steps between checkpoints (0: none)
-    checkpoint_buffer: bool = False  # if toggled, checkpoints hold the replay memory (7 GB)
-    resume: str = ""  # a checkpoint, or its run directory, to go on with
+    eval_only: bool = False  # trains nothing: evaluates the model of `--model-path`
+    model_path: str = ""  # with --eval-only, a model that `--save-model` saved, or a checkpoint
+    checkpoint_frequency: int = 250000  # the steps between checkpoints (0: only at an interrupt)
+    checkpoint_buffer: bool = False  # checkpoints hold the replay memory (7 GB for 1M; without, a resume refills it)
+    resume: str = ""  # a run directory, or its checkpoint, to go on with; it keeps the run's flags but those typed
 
     # Algorithm specific arguments
     env_id: str = "BreakoutNoFrameskip-v4"  # the game's id (NoFrameskip-v4 or ALE/...-v5)
@@ -61,9 +61,59 @@ class Args:
     start_e: float = 1.0  # epsilon at the start
     end_e: float = 0.01  # epsilon at the end of its schedule
     exploration_fraction: float = 0.10  # the fraction of the run epsilon falls over
-    double_dqn: bool = False  # if toggled, Double DQN (van Hasselt et al. 2016)
+    double_dqn: bool = False  # Double DQN (van Hasselt et al. 2016): θ picks the next action, θ⁻ values it
     learning_starts: int = 80000  # the step at which learning starts
     train_frequency: int = 4  # the steps between gradient steps
+
+
+# Each flag of Args has its line here, which part 2 reads before anything is made: what a resume
+# does with the flag, then, where some values are wrong, a test of the value v (given all the
+# flags a) and what the value must be. A resume's rules:
+# - "run": the run's own, from its checkpoint; a resume that types another value is refused;
+# - "model": a "run" flag that an evaluation also takes from the model (what its network was made for);
+# - "kept": the run's, from its checkpoint, unless the resume's command line types another value;
+# - "now": this command line's alone.
+# A flag added to Args without a line here is refused at start-up, so none goes unchecked.
+FLAGS = {
+    "exp_name": (
+        "run",
+        lambda v, a: v not in ("", ".", "..") and "/" not in v and "\0" not in v,
+        "a file name (no '/')",
+    ),
+    "seed": ("run", lambda v, a: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
+    "torch_deterministic": ("kept",),
+    "cuda": ("kept",),
+    "torch_threads": ("kept", lambda v, a: v >= 0, "0 or more"),
+    "track": ("kept",),
+    "wandb_project_name": ("kept",),
+    "wandb_entity": ("kept",),
+    "bf16": ("kept",),
+    "capture_video": ("kept",),
+    "save_model": ("kept",),
+    "eval_episodes": ("kept", lambda v, a: v > 0, "a positive integer"),
+    "eval_frequency": ("kept", lambda v, a: v >= 0, "0 or more"),
+    "eval_epsilon": ("kept", lambda v, a: v is None or 0 <= v <= 1, "in [0, 1]"),
+    "eval_only": ("now", lambda v, a: not v or a.model_path, "given with --model-path, the model to evaluate"),
+    "model_path": ("now", lambda v, a: not v or a.eval_only, "given with --eval-only, which evaluates it"),
+    "checkpoint_frequency": ("kept", lambda v, a: v >= 0, "0 or more"),
+    "checkpoint_buffer": ("kept",),
+    "resume": ("now",),
+    "env_id": ("model",),
+    "total_timesteps": ("kept", lambda v, a: v > 0, "a positive integer"),
+    "learning_rate": ("run", lambda v, a: 0 < v < float("inf"), "a positive number"),  # nan fails it too
+    "num_envs": ("run", lambda v, a: v > 0, "a positive integer"),
+    "buffer_size": ("run", lambda v, a: v > 0, "a positive integer"),
+    "gamma": ("run", lambda v, a: 0 <= v <= 1, "in [0, 1]"),
+    "tau": ("run", lambda v, a: 0 < v <= 1, "in (0, 1]"),
+    "target_network_frequency": ("run", lambda v, a: v > 0, "a positive integer"),
+    "batch_size": ("run", lambda v, a: 0 < v <= a.buffer_size, "in [1, --buffer-size ({buffer_size})]"),
+    "start_e": ("run", lambda v, a: 0 <= v <= 1, "in [0, 1]"),
+    "end_e": ("run", lambda v, a: 0 <= v <= 1, "in [0, 1]"),
+    "exploration_fraction": ("run", lambda v, a: 0 < v <= 1, "in (0, 1]"),
+    "double_dqn": ("run",),
+    "learning_starts": ("run", lambda v, a: v >= a.batch_size, "at least --batch-size ({batch_size})"),
+    "train_frequency": ("run", lambda v, a: v > 0, "a positive integer"),
+}
 
 
 # ---------------- the network
@@ -116,10 +166,6 @@ class ReplayBuffer:
         self.rewards = np.zeros((self.capacity, num_envs), dtype=np.float32)
         self.dones = np.zeros((self.capacity, num_envs), dtype=np.bool_)
 
-    @staticmethod
-    def bytes_per_entry(obs_shape: tuple) -> int:  # a frame, step in episode, action, reward, done
-        return int(np.prod(obs_shape[1:])) + 4 + 1 + 4 + 1
-
     def add(self, actions, rewards, next_obs, dones, autoreset):
         """One vector step; where autoreset[i], env i's entry starts a new episode."""
         p = self.pos
@@ -160,6 +206,44 @@ class ReplayBuffer:
         arrays = (obs, actions, self.rewards[rows, envs], next_obs, dones)
         return tuple(torch.from_numpy(a).to(self.device) for a in arrays)
 
+    def state_dict(self) -> dict:
+        """Every field set in __init__ but the device, for a checkpoint; the arrays as tensors
+        that share their memory, so that a checkpoint writes them without a copy."""
+        state = {}
+        for name, value in vars(self).items():
+            if isinstance(value, np.ndarray):
+                state[name] = torch.from_numpy(value)
+            elif isinstance(value, np.generic):  # a NumPy scalar, kept as a Python number
+                state[name] = value.item()
+            elif name != "device":
+                state[name] = value
+        return state
+
+    def load_state_dict(self, state: dict):
+        """Puts a checkpoint's memory back; raises ValueError, naming the field, where the
+        checkpoint's fields, shapes or dtypes are not those this memory has."""
+        mine = self.state_dict()
+        missing = sorted(mine.keys() - state.keys())
+        if missing:
+            raise ValueError(f"it has no field `{missing[0]}`, which this ReplayBuffer has")
+        extra = sorted(state.keys() - mine.keys())
+        if extra:
+            raise ValueError(f"it has a field `{extra[0]}`, which this ReplayBuffer lacks")
+        for name, value in state.items():
+            if isinstance(value, torch.Tensor) and isinstance(mine[name], torch.Tensor):
+                saved = f"{value.dtype} {tuple(value.shape)}"
+                here = f"{mine[name].dtype} {tuple(mine[name].shape)}"
+            else:
+                saved = type(value).__name__
+                here = type(mine[name]).__name__
+            if saved != here:
+                raise ValueError(f"its field `{name}` is {saved}, where this ReplayBuffer has {here}")
+        for name, value in state.items():
+            if isinstance(value, torch.Tensor):
+                np.copyto(getattr(self, name), value.numpy())
+            else:
+                setattr(self, name, value)
+
 
 # ---------------- the algorithm's steps
 def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
@@ -169,7 +253,7 @@ def linear_schedule(start_e: float, end_e: float, duration: float, t: int):
 def select_actions(q_network, obs, epsilon: float, n_actions: int, rng, device):
     """ε-greedy: a random action with probability ε, else argmax_a Q(obs, a)."""
     explore = rng.random(len(obs)) < epsilon
-    if explore.all():  # while ε is high, most steps need no forward
+    if explore.all():  # every env explores (most steps while ε is high): no forward pass is needed
         return rng.integers(n_actions, size=len(obs))
     obs = torch.as_tensor(obs, device=device)
     with torch.no_grad():
@@ -198,7 +282,7 @@ def td_update(q_network, target_network, optimizer, batch, gamma, double_dqn, bf
     optimizer.zero_grad()
     loss.backward()
     optimizer.step()
-    # tensors: reading them waits for the device, so only logging does
+    # They are returned as tensors: reading a value waits for the device, so only logging reads them.
     return loss.detach(), q_values.detach()
 
 
@@ -210,7 +294,8 @@ def update_target(target_network, q_network, tau: float):
 
 
 def crossings(global_step: int, num_envs: int, period: int) -> int:
-    """The multiples of `period` passed: periods count env steps."""
+    """How many multiples of `period` the last vector step passed (periods count env steps): 0 or 1 with one env,
+    up to `num_envs // period + 1` when the envs together pass several periods in one step."""
     return global_step // period - (global_step - num_envs) // period
 
 
@@ -347,8 +432,17 @@ def evaluate(q_network, args: Args, run_name: str):
 
 
 # ---------------- main: set up, then the loop
+# Part 2 takes these names from part 1: SCRIPT, Args and FLAGS, QNetwork, ReplayBuffer (with its
+# state_dict and load_state_dict), check_env, evaluate and main's `parts`. Where a change goes:
+# - the network: QNetwork; acting, learning and evaluation all call its forward, and a checkpoint
+#   or model is loaded only into a network whose parameters have the same names and shapes;
+# - the loss or the TD target: td_update;
+# - the replay memory: ReplayBuffer; a field set in __init__ is checkpointed and restored with the
+#   others by state_dict and load_state_dict;
+# - a flag: a field of Args and its line in FLAGS (its check, and what a resume does with it);
+# - a logged tag: logger.writer.add_scalar("group/tag", value, global_step) in the loop below.
 def main(args: Args):
-    obs_space, act_space, checkpoint, model = check_and_load(args, check_env, ReplayBuffer)
+    obs_space, act_space, checkpoint, model = check_and_load(args)
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -361,32 +455,38 @@ def main(args: Args):
 
     q_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     if args.eval_only:
-        q_network.load_state_dict(model["q_network"])
+        load_part(q_network, model["q_network"], f"the network of {args.model_path}")
         returns, _ = evaluate(q_network, args, run_name_of(args))
         return {"q_network": q_network, "eval_returns": returns}
-    run_dir = run_dir_of(args.resume) if args.resume else new_run(args)
-    envs = make_envs(args, os.path.basename(run_dir), args.num_envs)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
     target_network = QNetwork(act_space.n).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
     replay_buffer = ReplayBuffer(args.buffer_size, args.num_envs, device)
+    check_memory(replay_buffer, args.buffer_size)  # refused now if this machine cannot hold it
+    run_dir = run_dir_of(args.resume) if args.resume else new_run(args)
+    envs = make_envs(args, os.path.basename(run_dir), args.num_envs)
 
+    # what a checkpoint saves with each one's state_dict and a resume loads back
     parts = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer)
     global_step = 0
     exploration_steps = args.exploration_fraction * args.total_timesteps
     learning_starts = args.learning_starts
     logger = Logger(args, run_dir)  # TensorBoard, progress, evaluations
     if args.resume:
-        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, args)
+        global_step, exploration_steps, learning_starts = restore(checkpoint, parts, rng, logger, envs)
     checkpoint = None  # lets the memory-mapped file go
 
-    with Run(run_dir) as run:  # locked; Ctrl-C: a checkpoint, then exit
+    # While this block runs, the run directory is locked against a second process. Ctrl-C, SIGTERM
+    # or SIGHUP (a closed terminal) makes the loop write a checkpoint after the step and stop; a
+    # second one quits at once.
+    with Run(run_dir, parts, rng, logger, exploration_steps) as run:
         logger.open(global_step, device)
         obs, _ = envs.reset(seed=args.seed + global_step)  # seeded apart on a resume
-        autoreset = np.ones(args.num_envs, dtype=bool)
-        zeros = np.zeros(args.num_envs)
-        replay_buffer.add(zeros, zeros, obs, ~autoreset, autoreset)  # the first frames
-        autoreset = ~autoreset
+        # Each env's first observation is the first entry of its first episode in the memory.
+        nothing = np.zeros(args.num_envs)
+        first = np.ones(args.num_envs, dtype=bool)
+        replay_buffer.add(nothing, nothing, obs, ~first, first)  # no action, reward or done led to it
+        autoreset = np.zeros(args.num_envs, dtype=bool)  # the envs this step resets
         loss = None
         q_values = None
         for global_step in range(global_step + args.num_envs, args.total_timesteps + args.num_envs, args.num_envs):
@@ -406,46 +506,49 @@ def main(args: Args):
             logger.episodes(infos, global_step)
 
             if global_step > learning_starts:
+                # Loops, because with several envs one step can pass 0, 1 or more multiples of a period.
                 for _ in range(crossings(global_step, args.num_envs, args.train_frequency)):
                     batch = replay_buffer.sample(args.batch_size, rng)
-                    step = td_update(
+                    loss, q_values = td_update(
                         q_network, target_network, optimizer, batch, args.gamma, args.double_dqn, args.bf16
                     )
-                    loss, q_values = step
                 for _ in range(crossings(global_step, args.num_envs, args.target_network_frequency)):
                     update_target(target_network, q_network, args.tau)
 
             logger.evaluate(q_network, global_step)  # if due
             logger.step(global_step, epsilon, loss, q_values)  # every 100 steps
             if run.signum or due(args, global_step, args.checkpoint_frequency):
-                save_checkpoint(run_dir, parts, args, rng, logger, global_step, exploration_steps)
+                run.checkpoint(global_step)
             if run.signum:
                 break
-    logger.progress(global_step, final=True)
-    envs.close()
-    if args.save_model and not run.signum:
-        save_model(q_network, args, run_dir, logger.writer)
-    logger.close()
-    run.exit(args, global_step)
+        logger.progress(global_step, final=True)
+        envs.close()
+        if args.save_model and not run.signum:
+            save_model(q_network, run, global_step)  # evaluated, then written: the run is then complete
+        run.close(global_step)  # the logs closed, and the line that says how to go on
     return dict(run_dir=run_dir, **parts)  # for tests and notebooks
 
 
 # ================================================================ part 2: run support
 # The same text in dqn.py, dqn_polyak.py and dqn_atari.py (benchmark/sync_part2.py copies it from dqn.py):
-# input checks, loading, checkpoints, interrupts, logging and video. What differs between the scripts
-# (SCRIPT, NETWORK, Args, check_env, the replay memory) is defined in part 1; its imports are here.
+# input checks, loading, checkpoints, interrupts, logging and video. It works from the names that part 1
+# declares (listed above main) and holds no list of flags or of memory fields; its imports are here.
 import errno
 import fcntl
+import hashlib
 import shlex
 import signal
 import sys
 import threading
 import time
 from collections import deque
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import cv2
 from torch.utils.tensorboard import SummaryWriter
+
+with open(__file__, encoding="utf-8") as source:  # part 1's text identifies the code that wrote a checkpoint
+    PART1 = hashlib.sha256(source.read().split("\n# " + "=" * 64 + " part 2")[0].encode()).hexdigest()[:16]
 
 
 def require(condition, message: str):
@@ -454,36 +557,39 @@ def require(condition, message: str):
         raise SystemExit(f"{SCRIPT}: error: {message}")
 
 
-CHECKS = [  # (flags, which values are valid given all flags, what a value must be); a flag a script lacks is skipped
-    ("total_timesteps num_envs buffer_size train_frequency", lambda v, a: v > 0, "a positive integer"),
-    ("target_network_frequency eval_episodes", lambda v, a: v > 0, "a positive integer"),
-    ("batch_size", lambda v, a: 0 < v <= a.buffer_size, "in [1, --buffer-size ({buffer_size})]"),
-    ("learning_starts", lambda v, a: v >= a.batch_size, "at least --batch-size ({batch_size})"),
-    ("checkpoint_frequency eval_frequency torch_threads", lambda v, a: v >= 0, "0 or more"),
-    ("learning_rate", lambda v, a: 0 < v < float("inf"), "a positive number"),  # nan fails it too
-    ("seed", lambda v, a: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
-    ("exp_name", lambda v, a: v not in ("", ".", "..") and "/" not in v and "\0" not in v, "a file name (no '/')"),
-    ("hidden_sizes", lambda v, a: len(v) > 0 and min(v) > 0, "one or more positive integers"),
-    ("exploration_fraction tau", lambda v, a: 0 < v <= 1, "in (0, 1]"),
-    ("gamma start_e end_e eval_epsilon", lambda v, a: v is None or 0 <= v <= 1, "in [0, 1]"),
-]
-# A resume takes RUN_FLAGS from the command line (bf16: dqn_atari.py's), the others from the checkpoint: fixed
-# but for CHANGEABLE (--total-timesteps may be raised, W&B turned on or off).
-RUN_FLAGS = {"cuda", "torch_threads", "bf16", "capture_video", "save_model", "eval_only", "model_path", "resume"}
-RUN_FLAGS |= {"checkpoint_frequency", "checkpoint_buffer", "torch_deterministic"}
-CHANGEABLE = {"total_timesteps", "eval_frequency", "eval_episodes", "eval_epsilon"}
-CHANGEABLE |= {"track", "wandb_project_name", "wandb_entity"}
-MODEL_FLAGS = {"env_id", "hidden_sizes"}  # a model is evaluated on its env and network (hidden_sizes: the MLP's)
+def option(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
 
-def check_and_load(args: Args, check_env, memory_class):
+def parse_args(argv=None) -> Args:
+    """The command line. A resume's defaults are its checkpoint's flags but the "now" ones, an evaluation's are the
+    model's "model" flags; a typed flag counts as typed whatever its value (check_and_load refuses a changed one)."""
+    names = [field.name for field in fields(Args)]
+    for name in names:
+        require(name in FLAGS, f"{option(name)} has no line in FLAGS (after Args): give it its resume rule and check.")
+    for name in FLAGS:
+        require(name in names, f"FLAGS has a line for {option(name)}, which is not a field of Args: add or remove it.")
+    args = tyro.cli(Args, args=argv)
+    if args.eval_only and args.model_path:
+        saved = load(args.model_path, "--model-path", "model")
+        rules = ("model",)
+    elif args.resume and not args.eval_only:
+        saved = load(args.resume, "--resume", "checkpoint")
+        rules = ("run", "model", "kept")
+    else:
+        return args
+    defaults = {name: value for name, value in saved["args"].items() if name in FLAGS and FLAGS[name][0] in rules}
+    return tyro.cli(Args, args=argv, default=Args(**defaults))
+
+
+def check_and_load(args: Args):
     """One sentence for a bad input, before anything is made; the env's spaces, the checkpoint and the model."""
     values = asdict(args)
-    for names, valid, phrase in CHECKS:
-        for name in [name for name in names.split() if name in values]:
-            message = f"--{name.replace('_', '-')} must be {phrase.format(**values)}, got {values[name]!r}."
+    for name, (_, *check) in FLAGS.items():
+        if check:  # a test of the value, and what the value must be
+            valid, phrase = check
+            message = f"{option(name)} must be {phrase.format(**values)}, got {values[name]!r}."
             require(valid(values[name], args), message)
-    require(args.model_path or not args.eval_only, "--eval-only needs --model-path, a model saved by --save-model.")
     if args.track:
         try:
             import wandb  # noqa: F401 (only --track needs it)
@@ -492,50 +598,52 @@ def check_and_load(args: Args, check_env, memory_class):
     checkpoint = None
     model = None
     if args.eval_only:
-        model = load(args.model_path, "--model-path", "model", "network", NETWORK)
-        check_same(args, model, MODEL_FLAGS, "the model's", "a model is evaluated where it was trained")
+        model = load(args.model_path, "--model-path", "model")
+        check_same(args, model, ("model",), "the model's", "a model is evaluated where it was trained")
     elif args.resume:
-        checkpoint = load(args.resume, "--resume", "checkpoint", "script", SCRIPT)
-        fixed = checkpoint["args"].keys() - RUN_FLAGS - CHANGEABLE
-        check_same(args, checkpoint, fixed, "the checkpoint's", "a resumed run keeps its algorithm and shapes")
+        checkpoint = load(args.resume, "--resume", "checkpoint")
+        check_same(args, checkpoint, ("run", "model"), "the checkpoint's", "a resumed run keeps its algorithm")
+        for name in sorted(checkpoint["args"].keys() - FLAGS.keys()):
+            show(f"{option(name)} of the checkpoint is not a flag of {SCRIPT}: it is ignored")
+        for name in sorted(FLAGS.keys() - checkpoint["args"].keys()):
+            show(f"{option(name)} is not in the checkpoint: the run goes on with {getattr(args, name)!r}")
         run_dir = run_dir_of(args.resume)
         take_lock(run_dir).close()  # refused now if another process trains the run
-        step = checkpoint["global_step"]
-        if step >= args.total_timesteps:  # nothing to train: the run is left as it is
-            show(f"{run_dir} is complete at step {step:,}; extend it with: {command(run_dir, 2 * step)}")
-            raise SystemExit(0)
     else:
         too_long = len(run_name_of(args).encode()) + 4 > 255  # a file name's limit, with room for a -999 suffix
         require(not too_long, "--exp-name is too long: the run directory's name would pass 255 bytes.")
+    saved = model or checkpoint
+    if saved is not None and saved.get("part1") != PART1:
+        path = args.model_path if args.eval_only else args.resume
+        show(f"note: part 1 of {SCRIPT} is not the code that wrote {path}: it goes on where the network and memory fit")
     obs_space, act_space = check_env(args)
-    if not args.eval_only:
-        check_memory(args.buffer_size, memory_class.bytes_per_entry(obs_space.shape))
     return obs_space, act_space, checkpoint, model
 
 
-def check_same(args: Args, saved: dict, names: set, whose: str, why: str):
-    for name in sorted(names & saved["args"].keys()):
+def check_same(args: Args, saved: dict, rules: tuple, whose: str, why: str):
+    """Refuses a typed flag of those rules whose value is not the saved one."""
+    for name in sorted(saved["args"].keys() & FLAGS.keys()):
         value = getattr(args, name)
-        same = value == saved["args"][name]
-        option = "--" + name.replace("_", "-")
-        require(same, f"{option} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).")
+        same = FLAGS[name][0] not in rules or value == saved["args"][name]
+        require(same, f"{option(name)} {value} differs from {whose} {saved['args'][name]}: {why} (leave the flag out).")
 
 
-def check_memory(buffer_size: int, bytes_per_entry: int):
-    """Refuses a replay memory that the machine cannot hold now (on Linux), rather than failing later."""
+def check_memory(memory, buffer_size: int):
+    """Refuses a replay memory that the machine cannot hold now (on Linux). NumPy's zeros take no memory until they
+    are written, so the arrays' sizes are known, whatever fields the memory has, before any of it is used."""
     if not os.path.exists("/proc/meminfo"):
         return
     with open("/proc/meminfo") as f:
         available = [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")][0]
-    need = buffer_size * bytes_per_entry  # and about 1 GB for torch, the envs and the batches
-    fits = max(int((available - 1.5e9) / bytes_per_entry), 0)
+    need = sum(a.nbytes for a in vars(memory).values() if isinstance(a, np.ndarray))  # and 1 GB for torch and the rest
+    fits = max(int(buffer_size * (available - 1.5e9) / need), 0)
     memory = f"{need / 1e9:.1f} GB of replay memory (+1 GB), but {available / 1e9:.1f} GB are available"
     lower = f"lower --buffer-size (e.g. --buffer-size {fits})"
     require(need + 1e9 <= available, f"--buffer-size {buffer_size:,} needs {memory}: {lower}.")
 
 
-def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
-    """A checkpoint or a model (a run directory: its checkpoint) whose `key` is `expected`, or one sentence."""
+def load(path: str, flag: str, what: str) -> dict:
+    """A checkpoint or a model of these scripts (given a run directory: its checkpoint), or one sentence."""
     if os.path.isdir(path):
         path = os.path.join(path, "checkpoint.pt")
     require(os.path.exists(path), f"{flag} {path} does not exist.")
@@ -544,41 +652,66 @@ def load(path: str, flag: str, what: str, key: str, expected: str) -> dict:
     except Exception:
         saved = None
     require(saved is not None, f"{flag} {path} is not a readable {what} file (truncated, corrupted or not torch's).")
-    keys = {"script", "network", "args", "q_network"}
-    require(isinstance(saved, dict) and keys <= saved.keys(), f"{flag} {path} is not a {what} saved by {SCRIPT}.")
-    require(saved[key] == expected, f"{flag} {path} is a {what} saved by {saved['script']}: use that script.")
+    ours = isinstance(saved, dict) and {"args", "q_network"} <= saved.keys()
+    require(ours, f"{flag} {path} is not a {what} of these DQN scripts: it holds no flags and network.")
+    if what == "checkpoint":
+        model = f"evaluate it with --eval-only --model-path {path}, or resume its run directory"
+        require("optimizer" in saved, f"--resume {path} is a saved model, not a checkpoint: {model}.")
+        older = "resume it with the version that wrote it, or start a new run"
+        require("part1" in saved, f"--resume {path} was written by an older version of {SCRIPT}: {older}.")
     return saved
 
 
-def parse_args(argv=None) -> Args:
-    """The command line, with the checkpoint's flags as defaults (but RUN_FLAGS), or the model's MODEL_FLAGS."""
-    args = tyro.cli(Args, args=argv)
-    if args.eval_only and args.model_path:
-        saved = load(args.model_path, "--model-path", "model", "network", NETWORK)["args"]
-        typed = asdict(args).keys() - MODEL_FLAGS
-    elif args.resume and not args.eval_only:
-        saved = load(args.resume, "--resume", "checkpoint", "script", SCRIPT)["args"]
-        typed = RUN_FLAGS & asdict(args).keys()
-    else:
-        return args
-    defaults = {**saved, **{name: getattr(args, name) for name in typed}}
-    return tyro.cli(Args, args=argv, default=Args(**defaults))
+def load_part(part, state: dict, whose: str):
+    """Loads a saved state into a network, an optimizer or the replay memory, or stops with one sentence saying what
+    differs (of a network, its first parameter whose name or shape is not this one's)."""
+    kind = type(part).__name__
+    if isinstance(part, nn.Module):
+        mine = {key: tuple(value.shape) for key, value in part.state_dict().items()}
+        theirs = {key: tuple(getattr(value, "shape", ())) for key, value in state.items()}
+        differ = [key for key in [*mine, *theirs] if mine.get(key) != theirs.get(key)]
+        if differ:
+            key = differ[0]
+            shapes = f"{theirs.get(key, 'absent')} there, {mine.get(key, 'absent')} here"
+            require(False, f"{whose} is not this {kind}: its {key} is {shapes}; use the script that wrote it.")
+    try:
+        part.load_state_dict(state)
+    except (ValueError, RuntimeError, KeyError) as error:
+        require(False, f"{whose} does not fit this script's {kind} ({error}): use the script that wrote it.")
 
 
-def save_checkpoint(run_dir: str, parts: dict, args: Args, rng, logger, global_step: int, exploration_steps: float):
-    """Everything a resume needs to go on exactly where this step left off."""
-    memory = parts["replay_buffer"]
-    state = {name: part.state_dict() for name, part in parts.items() if part is not memory}
-    if args.checkpoint_buffer:  # its arrays as tensors that share their memory: saved without a copy
-        arrays = {name: torch.from_numpy(a) for name, a in vars(memory).items() if isinstance(a, np.ndarray)}
-        state["replay_buffer"] = {"pos": memory.pos, "count": memory.count, **arrays}
-    state.update(script=SCRIPT, network=NETWORK, args=asdict(args), global_step=global_step)
-    state.update(exploration_steps=exploration_steps, recent_returns=list(logger.recent_returns), best=logger.best)
-    state.update(rng=rng.bit_generator.state, python_rng=random.getstate(), torch_rng=torch.get_rng_state())
-    state.update(wandb_id=logger.wandb_id)
-    if torch.cuda.is_available():
-        state["cuda_rng"] = torch.cuda.get_rng_state_all()
-    write(os.path.join(run_dir, "checkpoint.pt"), state, f"the checkpoint of step {global_step:,}")
+def restore(checkpoint: dict, parts: dict, rng, logger, envs):
+    """Puts a checkpoint back; returns the step, the ε schedule's length and the step at which learning starts."""
+    learning_starts = logger.args.learning_starts
+    for name, part in parts.items():
+        if name in checkpoint:
+            load_part(part, checkpoint[name], f"the checkpoint's {name}")
+        elif isinstance(part, ReplayBuffer):  # saved with --checkpoint-buffer only
+            learning_starts += checkpoint["global_step"]
+            show(f"the checkpoint holds no replay memory: it is refilled, and learning resumes at {learning_starts:,}")
+        else:
+            require(False, f"the checkpoint has no {name}, which this script's main has: use the script that wrote it.")
+    rng.bit_generator.state = checkpoint["rng"]
+    random.setstate(checkpoint["python_rng"])
+    torch.set_rng_state(checkpoint["torch_rng"])
+    if "cuda_rng" in checkpoint and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
+    logger.recent_returns.extend(checkpoint["recent_returns"])
+    logger.best = checkpoint["best"]
+    logger.wandb_id = checkpoint["wandb_id"]
+    logger.first_env_episodes = checkpoint["first_env_episodes"]
+    recorder = envs.envs[0]
+    while isinstance(recorder, gym.Wrapper) and not isinstance(recorder, VideoRecorder):
+        recorder = recorder.env
+    if isinstance(recorder, VideoRecorder):  # its files go on from the episode at which the run stopped
+        recorder.episode = checkpoint["first_env_episodes"] - 1
+    step = checkpoint["global_step"]
+    model_path = os.path.join(logger.run_dir, f"{logger.args.exp_name}.pt")
+    saved = os.path.exists(model_path) and torch.load(model_path, weights_only=True).get("global_step") == step
+    if step >= logger.args.total_timesteps and (saved or not logger.args.save_model):  # nothing to do: left as it is
+        show(f"{logger.run_dir} is complete at step {step:,}; extend it with: {command(logger.run_dir, 2 * step)}")
+        raise SystemExit(0)
+    return step, checkpoint["exploration_steps"], learning_starts
 
 
 def due(args: Args, global_step: int, every: int) -> bool:
@@ -588,30 +721,12 @@ def due(args: Args, global_step: int, every: int) -> bool:
     return global_step >= args.total_timesteps or crossings(global_step, args.num_envs, every) > 0
 
 
-def restore(checkpoint: dict, parts: dict, rng, logger, args: Args):
-    """Puts a checkpoint back; returns the step, the ε schedule's length and the step at which learning starts."""
-    memory = parts["replay_buffer"]
-    for name, part in parts.items():
-        if part is not memory:
-            part.load_state_dict(checkpoint[name])
-    for name, value in checkpoint.get("replay_buffer", {}).items():  # a memory that was not saved is refilled
-        if isinstance(value, torch.Tensor):
-            np.copyto(getattr(memory, name), value.numpy())
-        else:
-            setattr(memory, name, value)
-    rng.bit_generator.state = checkpoint["rng"]
-    random.setstate(checkpoint["python_rng"])
-    torch.set_rng_state(checkpoint["torch_rng"])
-    if "cuda_rng" in checkpoint and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
-    logger.recent_returns.extend(checkpoint["recent_returns"])
-    logger.best = checkpoint["best"]
-    logger.wandb_id = checkpoint.get("wandb_id")
-    learning_starts = args.learning_starts
-    if "replay_buffer" not in checkpoint:
-        learning_starts += checkpoint["global_step"]
-        show(f"the checkpoint holds no replay memory: it is refilled, and learning resumes at step {learning_starts:,}")
-    return checkpoint["global_step"], checkpoint["exploration_steps"], learning_starts
+def checkpoint_step(run_dir: str):
+    """The step of the run's checkpoint on disk, or None where there is none."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.exists(path):
+        return None
+    return torch.load(path, weights_only=True, mmap=True)["global_step"]
 
 
 def write(path: str, state: dict, what: str):
@@ -622,16 +737,16 @@ def write(path: str, state: dict, what: str):
             f.flush()
             os.fsync(f.fileno())
         os.replace(f"{path}.tmp", path)
-    except (OSError, RuntimeError) as error:
-        cause = error.__context__ if isinstance(error, RuntimeError) else error  # torch.save wraps the OSError
+    except (OSError, RuntimeError) as error:  # torch.save wraps the OSError of a full disk in a RuntimeError
+        cause = error if isinstance(error, OSError) else error.__context__
         if not isinstance(cause, OSError):
             raise
         if os.path.exists(f"{path}.tmp"):
             os.remove(f"{path}.tmp")
         run_dir = os.path.dirname(path)
+        step = checkpoint_step(run_dir)
         intact = "no checkpoint of this run exists"
-        if os.path.exists(f"{run_dir}/checkpoint.pt"):
-            step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True, mmap=True)["global_step"]
+        if step is not None:
             intact = f"the checkpoint of step {step:,} is intact; make room, then resume with: {command(run_dir)}"
         require(False, f"could not write {what} to {path} ({cause.strerror}): {intact}.")
 
@@ -658,19 +773,26 @@ def command(run_dir: str, total_timesteps: int = 0) -> str:
 
 
 class Run:
-    """While a run trains: its directory locked; Ctrl-C, SIGTERM or SIGHUP (a closed terminal) checkpoints after
-    the step and exits, a second one at once. Leaving the block unlocks and puts the handlers from before back."""
+    """While a run trains: its directory locked, its checkpoints, and its signals. Ctrl-C, SIGTERM or SIGHUP (a closed
+    terminal) sets `signum`, so that the loop checkpoints after the step and stops; a second one quits at once.
+    Leaving the block unlocks and puts the handlers from before back."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     signum = 0
 
-    def __init__(self, run_dir: str):
+    def __init__(self, run_dir: str, parts: dict, rng, logger, exploration_steps: float):
         self.run_dir = run_dir
+        self.parts = parts
+        self.rng = rng
+        self.logger = logger
+        self.args = logger.args
+        self.exploration_steps = exploration_steps
 
     def __enter__(self):
         self.lock = take_lock(self.run_dir)
         if os.path.exists(os.path.join(self.run_dir, "checkpoint.pt.tmp")):  # a write that was killed
             os.remove(os.path.join(self.run_dir, "checkpoint.pt.tmp"))
+        self.saved_step = checkpoint_step(self.run_dir)  # the step of the checkpoint on disk (None: none)
         self.previous = {sig: signal.signal(sig, self.handle) for sig in self.SIGNALS}
         return self
 
@@ -680,18 +802,43 @@ class Run:
         self.lock.close()
 
     def handle(self, signum, frame):
+        name = signal.Signals(signum).name
         if self.signum:
+            on_disk = "no checkpoint of this run exists"
+            if self.saved_step is not None:
+                on_disk = f"the checkpoint of step {self.saved_step:,} is intact: resume with {command(self.run_dir)}"
+            show(f"\n{name} again: quitting at once, without a checkpoint of this step; {on_disk}")
             os._exit(128 + signum)
         self.signum = signum
-        show(f"\n{signal.Signals(signum).name}: checkpointing after this step (again to quit at once)")
+        show(f"\n{name}: the run stops after this step, with a checkpoint ({name} again: it quits at once)")
 
-    def exit(self, args: Args, global_step: int):
-        """The run's last line: the command that resumes it (then the signal's exit status), or that extends it."""
+    def checkpoint(self, global_step: int):
+        """Everything a resume needs to go on exactly where this step left off."""
+        keep = self.args.checkpoint_buffer  # the memory's arrays share their memory with the tensors: no copy
+        state = {
+            name: part.state_dict() for name, part in self.parts.items() if keep or not isinstance(part, ReplayBuffer)
+        }
+        state.update(args=asdict(self.args), part1=PART1, global_step=global_step)
+        state.update(exploration_steps=self.exploration_steps, recent_returns=list(self.logger.recent_returns))
+        state.update(best=self.logger.best, wandb_id=self.logger.wandb_id)
+        state.update(first_env_episodes=self.logger.first_env_episodes)
+        state.update(rng=self.rng.bit_generator.state, python_rng=random.getstate(), torch_rng=torch.get_rng_state())
+        if torch.cuda.is_available():
+            state["cuda_rng"] = torch.cuda.get_rng_state_all()
+        write(os.path.join(self.run_dir, "checkpoint.pt"), state, f"the checkpoint of step {global_step:,}")
+        self.saved_step = global_step
+
+    def close(self, global_step: int):
+        """Closes the logs. After a signal: a checkpoint of this step if there is none yet, the command that resumes
+        the run, and the signal's exit status; else the command that extends the run."""
+        self.logger.close()
+        if self.signum and self.saved_step != global_step:
+            self.checkpoint(global_step)
         if self.signum:
             show(f"checkpoint written at step {global_step:,}; resume with: {command(self.run_dir)}")
             raise SystemExit(128 + self.signum)
-        if args.checkpoint_frequency:
-            extend = command(self.run_dir, 2 * args.total_timesteps)
+        if self.saved_step == global_step:
+            extend = command(self.run_dir, 2 * global_step)
             show(f"checkpoint of step {global_step:,} in {self.run_dir}; extend the run with: {extend}")
 
 
@@ -737,6 +884,7 @@ class Logger:
         self.recent_returns = deque(maxlen=20)  # the progress line's mean return
         self.best = {"value": -np.inf, "step": 0}  # the best evaluation so far
         self.wandb_id = None  # the W&B run, which a resume continues
+        self.first_env_episodes = 0  # the episodes the first env finished: a resumed run's videos go on from there
 
     def open(self, global_step: int, device):
         """The log, from this step on: a resumed run drops what the old one logged after its checkpoint."""
@@ -768,6 +916,7 @@ class Logger:
         """Each training episode that ended on this step."""
         if "episode" not in infos:
             return
+        self.first_env_episodes += int(infos["_episode"][0])
         for i in np.flatnonzero(infos["_episode"]):
             self.writer.add_scalar("charts/episodic_return", infos["episode"]["r"][i], global_step)
             self.writer.add_scalar("charts/episodic_length", infos["episode"]["l"][i], global_step)
@@ -813,7 +962,11 @@ class Logger:
         if means["episodic_return"] > self.best["value"]:
             self.best = {"value": means["episodic_return"], "step": global_step}
             path = os.path.join(self.run_dir, f"{self.args.exp_name}_best.pt")
-            write(path, {**model_of(q_network, self.args), "best": self.best}, f"the best model (step {global_step:,})")
+            write(
+                path,
+                {**model_of(q_network, self.args, global_step), "best": self.best},
+                f"the best model (step {global_step:,})",
+            )
 
     def close(self):
         self.writer.close()
@@ -821,19 +974,21 @@ class Logger:
             self.wandb.finish()
 
 
-def model_of(q_network, args: Args) -> dict:
-    return dict(script=SCRIPT, network=NETWORK, args=asdict(args), q_network=q_network.state_dict())
+def model_of(q_network, args: Args, global_step: int) -> dict:
+    return dict(args=asdict(args), part1=PART1, global_step=global_step, q_network=q_network.state_dict())
 
 
-def save_model(q_network, args: Args, run_dir: str, writer: SummaryWriter):
-    """The network, then CleanRL's final evaluation at steps 0, 1, ... (unless --eval-frequency made one)."""
-    path = os.path.join(run_dir, f"{args.exp_name}.pt")
-    write(path, model_of(q_network, args), "the model")
-    show(f"model saved to {path}")
+def save_model(q_network, run, global_step: int):
+    """CleanRL's final evaluation, logged at steps 0, 1, ... (unless --eval-frequency made one), then the network. A
+    run is complete once the model of its last step is written: stopped before, its resume does both."""
+    args = run.args
     if not args.eval_frequency:
-        returns, _ = evaluate(q_network, args, os.path.basename(run_dir))
+        returns, _ = evaluate(q_network, args, os.path.basename(run.run_dir))
         for idx, episodic_return in enumerate(returns):
-            writer.add_scalar("eval/episodic_return", episodic_return, idx)
+            run.logger.writer.add_scalar("eval/episodic_return", episodic_return, idx)
+    path = os.path.join(run.run_dir, f"{args.exp_name}.pt")
+    write(path, model_of(q_network, args, global_step), "the model")
+    show(f"model saved to {path}")
 
 
 class VideoRecorder(gym.Wrapper):
@@ -884,8 +1039,13 @@ def ignore_full_disk(hook):
 
 if __name__ == "__main__":
     threading.excepthook = ignore_full_disk
+    args = parse_args()
     try:
-        main(parse_args())
+        main(args)
+    except MemoryError as error:  # a memory larger than the machine's, which NumPy cannot even reserve
+        require(
+            False, f"--buffer-size {args.buffer_size:,} needs more memory than this machine has ({error}): lower it."
+        )
     except OSError as e:
         if e.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise

@@ -8,6 +8,7 @@ import pytest
 import torch
 from helpers import run_dirs, run_script, scalars
 
+import dqn
 import dqn_atari
 
 
@@ -139,16 +140,6 @@ def _game_length(frame):
 
 
 # ---------------------------------------------------------------- checks before anything is allocated
-def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    args = dqn_atari.parse_args(["--buffer-size", "100000000"])  # 706 GB
-    with pytest.raises(SystemExit) as exit_info:
-        dqn_atari.main(args)
-    text = str(exit_info.value.code)
-    assert text.startswith("dqn_atari.py: error: --buffer-size 100,000,000 needs 706.6 GB of replay memory")
-    assert "lower --buffer-size" in text and not os.path.exists(tmp_path / "runs")
-
-
 @pytest.mark.parametrize(
     "flags,message",
     [
@@ -160,7 +151,8 @@ def test_memory_check_refuses_a_buffer_that_does_not_fit(tmp_path, monkeypatch):
         (["--seed", "-3"], "--seed must be in [0, 2**32 - 1]"),
         (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
         (["--batch-size", "64", "--buffer-size", "32"], "--batch-size must be in [1, --buffer-size (32)], got 64."),
-        (["--eval-only"], "--eval-only needs --model-path"),
+        (["--eval-only"], "--eval-only must be given with --model-path"),
+        (["--model-path", "m.pt"], "--model-path must be given with --eval-only"),
     ],
 )
 def test_bad_input_is_one_clear_sentence(flags, message, tmp_path, monkeypatch):
@@ -174,10 +166,15 @@ def test_bad_input_is_one_clear_sentence(flags, message, tmp_path, monkeypatch):
 
 def test_a_classic_control_model_is_refused(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    torch.save({"script": "dqn.py", "network": "mlp", "args": {}, "q_network": {}}, tmp_path / "mlp.pt")
+    args = vars(dqn.Args(env_id="BreakoutNoFrameskip-v4"))  # an MLP for Breakout, as dqn.py could not even make
+    torch.save({"args": args, "q_network": dqn.QNetwork(4, 4, (120, 84)).state_dict()}, tmp_path / "mlp.pt")
     with pytest.raises(SystemExit) as exit_info:
         dqn_atari.main(dqn_atari.parse_args(["--eval-only", "--model-path", "mlp.pt"]))
-    assert "saved by dqn.py" in str(exit_info.value.code)
+    text = str(exit_info.value.code)
+    assert (
+        "the network of mlp.pt is not this QNetwork: its layers.0.weight is (120, 4) there, (32, 4, 8, 8) here" in text
+    )
+    assert "\n" not in text
 
 
 # ---------------------------------------------------------------- whole runs
@@ -208,7 +205,7 @@ def test_smoke_run_save_and_eval(num_envs, tmp_path):
     )
     assert len(logged["eval/episodic_return"]) == 1
     saved = torch.load(os.path.join(run_dir, "dqn_atari.pt"), weights_only=True)
-    assert saved["network"] == "nature_cnn" and saved["args"]["num_envs"] == num_envs
+    assert saved["global_step"] == 400 and saved["args"]["num_envs"] == num_envs
     assert "step 400/400 100.0%" in proc.stdout
 
 

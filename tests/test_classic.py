@@ -71,11 +71,12 @@ def test_replay_holds_exactly_the_real_transitions(script, num_envs, buffer_size
         assert done == float(next_obs[2] == length)
 
 
-def test_replay_memory_size_is_what_the_memory_check_counts(script):
+def test_replay_memory_state_dict_covers_every_field_and_shares_the_arrays(script):
     mod = module(script)
     buffer = mod.ReplayBuffer(1000, (6,), torch.device("cpu"))
-    arrays = (buffer.obs, buffer.next_obs, buffer.actions, buffer.rewards, buffer.dones)
-    assert sum(a.nbytes for a in arrays) == 1000 * mod.ReplayBuffer.bytes_per_entry((6,))
+    state = buffer.state_dict()
+    assert set(state) == {"capacity", "pos", "count", "obs", "next_obs", "actions", "rewards", "dones"}
+    assert state["obs"].data_ptr() == buffer.obs.ctypes.data  # the checkpoint writes the array itself, no copy
 
 
 def test_replay_sample_shapes_and_range(script):
@@ -189,8 +190,8 @@ BAD_INPUTS = [
     (["--seed", "-1"], "--seed must be in [0, 2**32 - 1]"),
     (["--hidden-sizes", "64", "0"], "--hidden-sizes must be one or more positive integers"),
     (["--tau", "0"], "--tau must be in (0, 1]"),
-    (["--buffer-size", "100000000000"], "--buffer-size 100,000,000,000 needs 4800.0 GB of replay memory"),
-    (["--eval-only"], "--eval-only needs --model-path"),
+    (["--eval-only"], "--eval-only must be given with --model-path"),
+    (["--model-path", "m.pt"], "--model-path must be given with --eval-only, which evaluates it, got 'm.pt'."),
     (["--eval-only", "--model-path", "nope.pt"], "--model-path nope.pt does not exist"),
 ]
 
@@ -210,12 +211,16 @@ def test_bad_model_files_are_refused(script, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "garbage.pt").write_bytes(b"not a torch file at all")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
-    torch.save({"script": "dqn_atari.py", "network": "nature_cnn", "args": {}, "q_network": {}}, tmp_path / "atari.pt")
+    cnn = module("dqn_atari.py").QNetwork(2).state_dict()
+    torch.save({"args": vars(module(script).Args()), "q_network": cnn}, tmp_path / "atari.pt")
     mod = module(script)
     for name, message in [
         ("garbage.pt", "not a readable model file"),
-        ("other.pt", f"not a model saved by {script}"),
-        ("atari.pt", "saved by dqn_atari.py"),
+        ("other.pt", "is not a model of these DQN scripts: it holds no flags and network."),
+        (
+            "atari.pt",
+            "the network of atari.pt is not this QNetwork: its layers.0.weight is (32, 4, 8, 8) there, (120, 4)",
+        ),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             mod.main(mod.parse_args(["--eval-only", "--model-path", name]))
@@ -271,7 +276,7 @@ def test_save_model_then_eval_only(script, tmp_path):
     (run_dir,) = run_dirs(tmp_path)
     model_path = os.path.join(run_dir, "saved.pt")
     saved = torch.load(model_path, weights_only=True)
-    assert saved["script"] == script and saved["args"]["env_id"] == "CartPole-v1"
+    assert saved["global_step"] == 600 and saved["args"]["env_id"] == "CartPole-v1"
     evals = scalars(run_dir)["eval/episodic_return"]
     assert [s for s, _ in evals] == [0, 1, 2] and [v for _, v in evals] == printed_returns(proc.stdout)
     # the saved model, evaluated on its own, plays the same episodes as the run's final evaluation did
@@ -294,10 +299,7 @@ def test_eval_only_plays_the_saved_weights(script, tmp_path, monkeypatch):
             q_network.layers[-1].bias[preferred] = 100.0
         torch.save(
             dict(
-                script=script,
-                network=mod.NETWORK,
-                args=vars(mod.Args(env_id="FixedEpisodeEnv-v0", hidden_sizes=(16,))),
-                q_network=q_network.state_dict(),
+                args=vars(mod.Args(env_id="FixedEpisodeEnv-v0", hidden_sizes=(16,))), q_network=q_network.state_dict()
             ),
             f"{preferred}.pt",
         )

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 from helpers import ROOT, run_dirs, run_script
@@ -93,7 +94,7 @@ def test_eval_only_refuses_another_environment_than_the_models(script, tmp_path,
     )
     network = mod.QNetwork(4) if script == "dqn_atari.py" else mod.QNetwork(4, 2, (120, 84))
     torch.save(
-        dict(script=script, network=mod.NETWORK, args=vars(mod.Args(env_id=trained)), q_network=network.state_dict()),
+        dict(args=vars(mod.Args(env_id=trained)), q_network=network.state_dict()),
         "model.pt",
     )
     text = refusal(mod, ["--eval-only", "--model-path", "model.pt", "--env-id", other])
@@ -103,11 +104,29 @@ def test_eval_only_refuses_another_environment_than_the_models(script, tmp_path,
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_atari.py"])
 def test_the_suggested_buffer_size_can_be_pasted(script, tmp_path, monkeypatch):
+    """A memory a little larger than what is available (NumPy reserves it, untouched): refused, with a size that
+    fits. The check counts the memory's own arrays, so it holds for whatever fields a learner gives it."""
     monkeypatch.chdir(tmp_path)
     mod = module(script)
-    text = refusal(mod, ["--buffer-size", "100000000000"])
+    small = mod.ReplayBuffer(1000, (4,), "cpu") if script == "dqn.py" else mod.ReplayBuffer(1000, 1, "cpu")
+    per_entry = sum(a.nbytes for a in vars(small).values() if isinstance(a, np.ndarray)) / 1000
+    with open("/proc/meminfo") as f:
+        available = [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")][0]
+    size = int((available - 0.5e9) / per_entry)
+    text = refusal(mod, ["--buffer-size", str(size)])
+    assert f"--buffer-size {size:,} needs" in text and not os.path.exists(tmp_path / "runs")
     suggested = re.search(r"\(e\.g\. --buffer-size (\S+)\)", text)[1]
     assert mod.parse_args(["--buffer-size", suggested]).buffer_size == int(suggested) > 0
+    assert int(suggested) * per_entry + 1e9 <= available
+
+
+@pytest.mark.parametrize("script", RUNNING)
+def test_a_memory_larger_than_the_machine_is_one_sentence(script, tmp_path):
+    """More than NumPy can even reserve (a MemoryError where the kernel refuses it), or more than is available."""
+    proc = run_script(script, "--buffer-size", "100000000000", cwd=tmp_path, check=False)
+    last = proc.stderr.splitlines()[-1]  # after ale-py's banner on Atari
+    assert proc.returncode == 1 and last.startswith(f"{script}: error: --buffer-size 100,000,000,000 needs ")
+    assert "lower" in last and "Traceback" not in proc.stderr and not os.path.exists(tmp_path / "runs")
 
 
 @pytest.mark.parametrize("files", [["requirements.txt"], ["requirements.txt", "requirements-dev.txt"]])
