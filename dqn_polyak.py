@@ -473,11 +473,9 @@ def option(name: str) -> str:
 def parse_args(argv=None) -> Args:
     """The command line. A resume's defaults are its checkpoint's flags but the "now" ones, an evaluation's are the
     model's "model" flags; a typed flag counts as typed whatever its value (check_and_load refuses a changed one)."""
-    names = [field.name for field in fields(Args)]
-    for name in names:
-        require(name in FLAGS, f"{option(name)} has no line in FLAGS (after Args): give it its resume rule and check.")
-    for name in FLAGS:
-        require(name in names, f"FLAGS has a line for {option(name)}, which is not a field of Args: add or remove it.")
+    unmatched = sorted({field.name for field in fields(Args)} ^ FLAGS.keys())
+    if unmatched:  # a flag added to Args or removed from it, and not in FLAGS
+        require(False, f"{option(unmatched[0])} is in Args or FLAGS, not both: each field of Args has its FLAGS line.")
     args = tyro.cli(Args, args=argv)
     if args.eval_only and args.model_path:
         saved = load(args.model_path, "--model-path", "model")
@@ -546,9 +544,9 @@ def check_memory(memory, buffer_size: int):
         available = [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")][0]
     need = sum(a.nbytes for a in vars(memory).values() if isinstance(a, np.ndarray))  # and 1 GB for torch and the rest
     fits = max(int(buffer_size * (available - 1.5e9) / need), 0)
-    memory = f"{need / 1e9:.1f} GB of replay memory (+1 GB), but {available / 1e9:.1f} GB are available"
+    sizes = f"{need / 1e9:.1f} GB of replay memory (+1 GB), but {available / 1e9:.1f} GB are available"
     lower = f"lower --buffer-size (e.g. --buffer-size {fits})"
-    require(need + 1e9 <= available, f"--buffer-size {buffer_size:,} needs {memory}: {lower}.")
+    require(need + 1e9 <= available, f"--buffer-size {buffer_size:,} needs {sizes}: {lower}.")
 
 
 def load(path: str, flag: str, what: str) -> dict:
@@ -578,11 +576,9 @@ def load_part(part, state: dict, whose: str):
     if isinstance(part, nn.Module):
         mine = {key: tuple(value.shape) for key, value in part.state_dict().items()}
         theirs = {key: tuple(getattr(value, "shape", ())) for key, value in state.items()}
-        differ = [key for key in [*mine, *theirs] if mine.get(key) != theirs.get(key)]
-        if differ:
-            key = differ[0]
-            shapes = f"{theirs.get(key, 'absent')} there, {mine.get(key, 'absent')} here"
-            require(False, f"{whose} is not this {kind}: its {key} is {shapes}; use the script that wrote it.")
+        key = next((key for key in [*mine, *theirs] if mine.get(key) != theirs.get(key)), None)
+        shapes = f"{theirs.get(key, 'absent')} there, {mine.get(key, 'absent')} here"
+        require(key is None, f"{whose} is not this {kind}: its {key} is {shapes}; use the script that wrote it.")
     try:
         part.load_state_dict(state)
     except (ValueError, RuntimeError, KeyError) as error:
@@ -609,11 +605,8 @@ def restore(checkpoint: dict, parts: dict, rng, logger, envs):
     logger.best = checkpoint["best"]
     logger.wandb_id = checkpoint["wandb_id"]
     logger.first_env_episodes = checkpoint["first_env_episodes"]
-    recorder = envs.envs[0]
-    while isinstance(recorder, gym.Wrapper) and not isinstance(recorder, VideoRecorder):
-        recorder = recorder.env
-    if isinstance(recorder, VideoRecorder):  # its files go on from the episode at which the run stopped
-        recorder.episode = checkpoint["first_env_episodes"] - 1
+    if logger.args.capture_video:  # the first env's videos go on from the episode at which the run stopped
+        envs.envs[0].set_wrapper_attr("video_episode", checkpoint["first_env_episodes"] - 1)
     step = checkpoint["global_step"]
     model_path = os.path.join(logger.run_dir, f"{logger.args.exp_name}.pt")
     saved = os.path.exists(model_path) and torch.load(model_path, weights_only=True).get("global_step") == step
@@ -694,7 +687,7 @@ class Run:
         self.parts = parts
         self.rng = rng
         self.logger = logger
-        self.args = logger.args
+        self.args = logger.args  # the run's flags
         self.exploration_steps = exploration_steps
 
     def __enter__(self):
@@ -871,11 +864,8 @@ class Logger:
         if means["episodic_return"] > self.best["value"]:
             self.best = {"value": means["episodic_return"], "step": global_step}
             path = os.path.join(self.run_dir, f"{self.args.exp_name}_best.pt")
-            write(
-                path,
-                {**model_of(q_network, self.args, global_step), "best": self.best},
-                f"the best model (step {global_step:,})",
-            )
+            best = {**model_of(q_network, self.args, global_step), "best": self.best}
+            write(path, best, f"the best model (step {global_step:,})")
 
     def close(self):
         self.writer.close()
@@ -906,14 +896,14 @@ class VideoRecorder(gym.Wrapper):
     def __init__(self, env, folder: str):
         super().__init__(env)
         self.folder = folder
-        self.episode = -1
+        self.video_episode = -1  # the episode being played
         self.video = None
 
     def reset(self, **kwargs):
         result = self.env.reset(**kwargs)
         self.close_video()
-        self.episode += 1
-        k = self.episode
+        self.video_episode += 1
+        k = self.video_episode
         if k < 1000 and round(k ** (1 / 3)) ** 3 == k or k % 1000 == 0:
             os.makedirs(self.folder, exist_ok=True)
             path = os.path.join(self.folder, f"episode-{k}.mp4")
@@ -953,7 +943,7 @@ if __name__ == "__main__":
         main(args)
     except MemoryError as error:  # a memory larger than the machine's, which NumPy cannot even reserve
         require(
-            False, f"--buffer-size {args.buffer_size:,} needs more memory than this machine has ({error}): lower it."
+            False, f"--buffer-size {args.buffer_size:,} needs more memory than the machine has ({error}): lower it."
         )
     except OSError as e:
         if e.errno not in (errno.ENOSPC, errno.EDQUOT):

@@ -115,8 +115,9 @@ def test_resume_restores_weights_optimizer_and_memory_bit_for_bit(script, tmp_pa
     n = saved_memory["count"]  # dqn_atari.py's memory also takes the new episodes' first frames: one entry more
     assert 0 < n < out["replay_buffer"].capacity
     assert memory.count == n + 1 + (script == "dqn_atari.py")
-    arrays = [k for k in saved_memory if k not in ("pos", "count")]
-    assert len(arrays) == 5  # obs or frames, ...
+    arrays = [k for k, v in saved_memory.items() if isinstance(v, torch.Tensor)]
+    assert len(arrays) == 5  # obs or frames, ...; the rest are numbers, restored too
+    assert all(memory.state_dict()[k] == v for k, v in saved_memory.items() if k not in (*arrays, "pos", "count"))
     assert all(torch.equal(torch.from_numpy(getattr(memory, k)[:n]), saved_memory[k][:n]) for k in arrays)
 
 
