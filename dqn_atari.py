@@ -523,7 +523,7 @@ def main(args: Args):
                 break
         logger.progress(global_step, final=True)
         envs.close()
-        if args.save_model and not run.signum:
+        if args.save_model and global_step >= args.total_timesteps:  # at the end, not when a signal stopped it sooner
             save_model(q_network, run, global_step)  # evaluated, then written: the run is then complete
         run.close(global_step)  # the logs closed, and the line that says how to go on
     return dict(run_dir=run_dir, **parts)  # for tests and notebooks
@@ -684,7 +684,8 @@ def restore(checkpoint: dict, parts: dict, rng, logger, envs):
             load_part(part, checkpoint[name], f"the checkpoint's {name}")
         elif isinstance(part, ReplayBuffer):  # saved with --checkpoint-buffer only
             learning_starts += checkpoint["global_step"]
-            show(f"the checkpoint holds no replay memory: it is refilled, and learning resumes at {learning_starts:,}")
+            refilled = f"it is refilled, and learning resumes at step {learning_starts:,}"
+            show(f"the checkpoint holds no replay memory: {refilled}")
         else:
             require(False, f"the checkpoint has no {name}, which this script's main has: use the script that wrote it.")
     rng.bit_generator.state = checkpoint["rng"]

@@ -224,17 +224,17 @@ def test_bad_checkpoints_are_refused_with_a_sentence(script, tmp_path, monkeypat
     good = open(os.path.join(run_dir, "checkpoint.pt"), "rb").read()
     (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
     (tmp_path / "corrupted.pt").write_bytes(b"\x00" * 4096 + good[4096:])
-    other = "dqn_polyak.py" if script == "dqn.py" else "dqn.py"
+    saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
+    *_, last = saved["q_network"]  # another network: one without the last layer's bias
     torch.save(
-        {**torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True), "script": other},
-        tmp_path / "other.pt",
+        {**saved, "q_network": {k: v for k, v in saved["q_network"].items() if k != last}}, tmp_path / "other.pt"
     )
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     cases = [
         ("truncated.pt", "is not a readable checkpoint"),
         ("corrupted.pt", "is not a readable checkpoint"),
-        ("other.pt", f"is a checkpoint saved by {other}: use that script"),
-        ("foreign.pt", f"is not a checkpoint saved by {script}"),
+        ("other.pt", f"the checkpoint's q_network is not this QNetwork: its {last} is absent there"),
+        ("foreign.pt", "is not a checkpoint of these DQN scripts: it holds no flags and network."),
         ("missing.pt", "does not exist"),
     ]
     for name, message in cases:

@@ -131,14 +131,15 @@ def test_the_printed_resume_command_works_in_the_same_shell(tmp_path):
 
 
 def test_a_complete_run_resumes_to_one_line_and_is_left_as_it_is(tmp_path):
-    """--num-envs 3 does not divide 5000: the run ends at step 5001, which a plain resume accepts as complete."""
+    """--num-envs 3 does not divide 5000: the run ends at step 5001, which a plain resume accepts as complete; both
+    lines suggest the same extension, to twice the step reached."""
     flags = ["--num-envs", "3", "--total-timesteps", "5000", "--learning-starts", "500", "--batch-size", "32"]
     proc = run_script("dqn.py", *flags, cwd=tmp_path)
     (run_dir,) = run_dirs(tmp_path)
     run = os.path.join("runs", os.path.basename(run_dir))
     assert step_of(run_dir) == 5001
     assert proc.stdout.strip().splitlines()[-1] == (
-        f"checkpoint of step 5,001 in {run}; extend the run with: python {DQN} --resume {run} --total-timesteps 10000"
+        f"checkpoint of step 5,001 in {run}; extend the run with: python {DQN} --resume {run} --total-timesteps 10002"
     )
 
     def files():  # but the lock file, which the resume takes to see that no process trains the run
