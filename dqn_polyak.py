@@ -72,11 +72,7 @@ class Args:
 # - "now": this command line's alone.
 # A flag added to Args without a line here is refused at start-up, so none goes unchecked.
 FLAGS = {
-    "exp_name": (
-        "run",
-        lambda v, a: v not in ("", ".", "..") and "/" not in v and "\0" not in v,
-        "a file name (no '/')",
-    ),
+    "exp_name": ("run", lambda v, a: v not in ("", ".", "..") and "/" not in v, "a file name (no '/')"),
     "seed": ("run", lambda v, a: 0 <= v < 2**32, "in [0, 2**32 - 1]"),  # numpy's legacy seeding takes no more
     "torch_deterministic": ("kept",),
     "cuda": ("kept",),
