@@ -210,3 +210,23 @@ def test_an_interrupt_during_the_final_evaluation(tmp_path, monkeypatch, capsys)
         with pytest.raises(SystemExit) as exit_info:
             dqn.main(dqn.parse_args(["--resume", run_dir]))
         assert exit_info.value.code == 0 and "is complete at step 500" in capsys.readouterr().out
+
+
+def test_a_changed_activation_loads_and_says_that_part_1_differs(tmp_path, monkeypatch, capsys):
+    """Same parameter names and shapes, another forward: the model evaluates, and one line says the code differs."""
+    monkeypatch.chdir(tmp_path)
+    import dqn
+
+    model = {"args": vars(dqn.Args()), "part1": dqn.PART1, "q_network": dqn.QNetwork(4, 2, (120, 84)).state_dict()}
+    torch.save(model, "model.pt")  # as dqn.py saves one
+    dqn.main(dqn.parse_args(["--eval-only", "--model-path", "model.pt", "--eval-episodes", "1", "--no-cuda"]))
+    assert "part 1" not in capsys.readouterr().out
+    mod = copy_with(
+        "dqn.py",
+        tmp_path,
+        "tanh_dqn",
+        ("            layers.append(nn.ReLU())\n", "            layers.append(nn.Tanh())\n"),
+    )
+    mod.main(mod.parse_args(["--eval-only", "--model-path", "model.pt", "--eval-episodes", "1", "--no-cuda"]))
+    out = capsys.readouterr().out
+    assert "note: part 1 of tanh_dqn.py is not the code that wrote model.pt" in out and "mean return" in out
