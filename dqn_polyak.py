@@ -43,7 +43,7 @@ class Args:
     model_path: str = ""  # with --eval-only, a model that `--save-model` saved, or a checkpoint
     checkpoint_frequency: int = 50000  # the steps between checkpoints (0: only at an interrupt)
     checkpoint_buffer: bool = True  # checkpoints hold the replay memory (--no-checkpoint-buffer: a resume refills it)
-    resume: str = ""  # a run directory, or its checkpoint, to go on with; it keeps the run's flags but those typed
+    resume: str = ""  # a run directory, or its checkpoint, to go on with: every flag is the run's unless typed (FLAGS)
 
     # Algorithm specific arguments
     env_id: str = "CartPole-v1"  # the environment's id
@@ -275,6 +275,8 @@ def check_env(args: Args):
     env_id = args.env_id
     try:
         env = gym.make(env_id)
+    except ModuleNotFoundError:  # an id of the form module:Env imports the module
+        require(False, f"{env_id} names the module {env_id.split(':')[0]}, which cannot be imported: install it.")
     except gym.error.DependencyNotInstalled as e:
         require(False, f"{env_id} needs a package that is not installed: {e}")
     except gym.error.Error as e:
@@ -289,7 +291,9 @@ def check_env(args: Args):
     actions = "DQN needs discrete actions (Discrete, starting at 0)"
     require(discrete, f"{env_id} has the action space {act_space}; {actions}.")
     vectors = isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
-    observations = "this MLP needs vectors: use dqn_atari.py for Atari images"
+    observations = "this MLP takes vectors, a Box of one dimension"
+    if isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 3:
+        observations += ": use dqn_atari.py for Atari images"
     require(vectors, f"{env_id} has the observation space {obs_space}; {observations}.")
     return obs_space, act_space
 
@@ -441,6 +445,7 @@ def main(args: Args):
 import errno
 import fcntl
 import hashlib
+import math
 import shlex
 import signal
 import sys
@@ -495,9 +500,12 @@ def check_and_load(args: Args):
             require(valid(values[name], args), message)
     if args.track:
         try:
-            import wandb  # noqa: F401 (only --track needs it)
+            import wandb  # only --track needs it
         except ImportError:
             require(False, "--track logs to Weights & Biases, which is not installed: pip install wandb")
+        offline = os.environ.get("WANDB_MODE") in ("offline", "dryrun", "disabled")  # no account needed
+        login = "run `wandb login`, or set WANDB_API_KEY, or WANDB_MODE=offline to log here and sync later"
+        require(offline or wandb.login(prompt=False, verify=False), f"--track has no W&B API key here: {login}.")
     checkpoint = None
     model = None
     if args.eval_only:
@@ -511,10 +519,14 @@ def check_and_load(args: Args):
         for name in sorted(FLAGS.keys() - checkpoint["args"].keys()):
             show(f"{option(name)} is not in the checkpoint: the run goes on with {getattr(args, name)!r}")
         run_dir = run_dir_of(args.resume)
+        require(writable(run_dir), f"{run_dir} cannot be written here (read-only, or not yours): resume it elsewhere.")
         take_lock(run_dir).close()  # refused now if another process trains the run
     else:
-        too_long = len(run_name_of(args).encode()) + 4 > 255  # a file name's limit, with room for a -999 suffix
+        too_long = len(run_name_of(args).encode()) + 9 > 255  # a name's limit, with room for -999 and -eval (videos)
         require(not too_long, "--exp-name is too long: the run directory's name would pass 255 bytes.")
+        require(writable("runs"), f"runs/ cannot be written in {os.getcwd()} (read-only, or not yours): run elsewhere.")
+    if args.capture_video:
+        require(writable("videos"), f"videos/ cannot be written in {os.getcwd()}: run elsewhere, or without it.")
     saved = model or checkpoint
     if saved is not None and saved.get("part1") != PART1:
         path = args.model_path if args.eval_only else args.resume
@@ -642,12 +654,22 @@ def write(path: str, state: dict, what: str):
             raise
         if os.path.exists(f"{path}.tmp"):
             os.remove(f"{path}.tmp")
-        run_dir = os.path.dirname(path)
-        step = checkpoint_step(run_dir)
-        intact = "no checkpoint of this run exists"
-        if step is not None:
-            intact = f"the checkpoint of step {step:,} is intact; make room, then resume with: {command(run_dir)}"
-        require(False, f"could not write {what} to {path} ({cause.strerror}): {intact}.")
+        require(False, f"could not write {what} to {path} ({cause.strerror}): {intact(os.path.dirname(path))}.")
+
+
+def intact(run_dir: str) -> str:
+    """What is left to go on from after a failure: the checkpoint on disk and the command that resumes it."""
+    step = checkpoint_step(run_dir)
+    if step is None:
+        return "no checkpoint of this run exists"
+    return f"the checkpoint of step {step:,} is intact; make room, then resume with: {command(run_dir)}"
+
+
+def writable(path: str) -> bool:
+    """Whether `path`, or the folder that would hold it, can be written (not read-only, not another user's)."""
+    while not os.path.exists(path):
+        path = os.path.dirname(os.path.abspath(path))
+    return os.access(path, os.W_OK)
 
 
 def take_lock(run_dir: str):
@@ -695,24 +717,26 @@ class Run:
         self.previous = {sig: signal.signal(sig, self.handle) for sig in self.SIGNALS}
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, kind, error, traceback):
         for sig, handler in self.previous.items():
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: not set from Python
         self.lock.close()
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):  # TensorBoard's writes
+            require(False, f"could not write the TensorBoard log ({error.strerror}): {intact(self.run_dir)}.")
 
     def handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.signum:
-            on_disk = "no checkpoint of this run exists"
-            if self.saved_step is not None:
-                on_disk = f"the checkpoint of step {self.saved_step:,} is intact: resume with {command(self.run_dir)}"
-            show(f"\n{name} again: quitting at once, without a checkpoint of this step; {on_disk}")
+            show(f"\n{name} again: quitting at once, without a checkpoint of this step; {intact(self.run_dir)}")
             os._exit(128 + signum)
         self.signum = signum
         show(f"\n{name}: the run stops after this step, with a checkpoint ({name} again: it quits at once)")
 
     def checkpoint(self, global_step: int):
-        """Everything a resume needs to go on exactly where this step left off."""
+        """Everything a resume needs to go on exactly where this step left off (but a network that diverged)."""
+        for part in self.parts.values():
+            if isinstance(part, nn.Module) and not all(torch.isfinite(p).all() for p in part.parameters()):
+                diverged(self.args, global_step, "the network's weights", "nan or inf", self.run_dir)
         keep = self.args.checkpoint_buffer  # the memory's arrays share their memory with the tensors: no copy
         state = {
             name: part.state_dict() for name, part in self.parts.items() if keep or not isinstance(part, ReplayBuffer)
@@ -789,6 +813,7 @@ class Logger:
         """The log, from this step on: a resumed run drops what the old one logged after its checkpoint."""
         self.start_time = time.time()
         self.start_step = global_step
+        self.shown = self.start_time  # when the last progress line was printed
         if self.args.track:  # before the writer, whose scalars W&B then gets too
             import wandb
 
@@ -808,7 +833,7 @@ class Logger:
         if not global_step:  # the flags, as a table in the TEXT tab (a resumed run has it)
             rows = "\n".join(f"|{name}|{value}|" for name, value in asdict(self.args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
-        logdir = os.path.dirname(os.path.normpath(self.run_dir)) or ".."  # the folder that holds the run
+        logdir = os.path.relpath(os.path.dirname(os.path.abspath(self.run_dir)))  # the folder that holds the run
         show(f"{SCRIPT}: run {self.run_dir} on {device}{resumed}: tensorboard --logdir {logdir}")
 
     def episodes(self, infos: dict, global_step: int):
@@ -828,11 +853,17 @@ class Logger:
         self.writer.add_scalar("charts/SPS", self.sps(global_step), global_step)
         self.writer.add_scalar("charts/epsilon", epsilon, global_step)
         if loss is not None:
-            self.writer.add_scalar("losses/td_loss", loss.item(), global_step)
-            self.writer.add_scalar("losses/q_values", q_values.mean().item(), global_step)
+            td_loss = loss.item()
+            q_mean = q_values.mean().item()
+            if not math.isfinite(td_loss + q_mean):  # diverged: stopped, the last checkpoint kept
+                diverged(self.args, global_step, "the TD loss and mean Q-value", f"{td_loss}, {q_mean}", self.run_dir)
+            self.writer.add_scalar("losses/td_loss", td_loss, global_step)
+            self.writer.add_scalar("losses/q_values", q_mean, global_step)
         total = self.args.total_timesteps
         parts = 1000 if sys.stdout.isatty() else 10
-        if global_step < total and parts * global_step // total > parts * (global_step - 100) // total:
+        next_part = parts * global_step // total > parts * (global_step - 100) // total
+        late = not sys.stdout.isatty() and time.time() - self.shown >= 300  # a log file: every 10%, or 5 minutes
+        if global_step < total and (next_part or late):
             self.progress(global_step, final=False)  # the 100% line is the last one
 
     def sps(self, global_step: int) -> float:
@@ -850,6 +881,7 @@ class Logger:
         if sys.stdout.isatty() and not final:
             end = ""  # redrawn in place
         show(line, end)
+        self.shown = time.time()
 
     def evaluate(self, q_network, global_step: int):
         """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
@@ -868,6 +900,12 @@ class Logger:
         self.writer.close()
         if self.args.track:
             self.wandb.finish()
+
+
+def diverged(args: Args, global_step: int, what: str, value: str, run_dir: str):
+    """Stops a run whose learning diverged, with the flag to lower."""
+    lower = f"lower --learning-rate ({args.learning_rate:g})"
+    require(False, f"{what} at step {global_step:,} are {value}: the run diverged; {lower}; {intact(run_dir)}.")
 
 
 def model_of(q_network, args: Args, global_step: int) -> dict:
@@ -935,14 +973,10 @@ def ignore_full_disk(hook):
 
 if __name__ == "__main__":
     threading.excepthook = ignore_full_disk
+    if sys.stdout is None:  # started with its output closed (`>&-`): what it prints goes nowhere
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (open while the script runs)
     args = parse_args()
     try:
         main(args)
     except MemoryError as error:  # a memory larger than the machine's, which NumPy cannot even reserve
-        require(
-            False, f"--buffer-size {args.buffer_size:,} needs more memory than the machine has ({error}): lower it."
-        )
-    except OSError as e:
-        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
-            raise
-        require(False, f"could not write the TensorBoard log ({e.strerror}): make room, then resume with --resume RUN.")
+        require(False, f"--buffer-size {args.buffer_size:,} needs more memory than there is ({error}): lower it.")

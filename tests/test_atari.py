@@ -152,6 +152,7 @@ def _game_length(frame):
         (["--exploration-fraction", "0"], "--exploration-fraction must be in (0, 1]"),
         (["--batch-size", "64", "--buffer-size", "32"], "--batch-size must be in [1, --buffer-size (32)], got 64."),
         (["--eval-only"], "--eval-only must be given with --model-path"),
+        (["--env-id", "foo:Bar-v0"], "foo:Bar-v0 names the module foo, which cannot be imported: install it."),
         (["--model-path", "m.pt"], "--model-path must be given with --eval-only"),
     ],
 )

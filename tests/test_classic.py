@@ -191,6 +191,12 @@ BAD_INPUTS = [
     (["--hidden-sizes", "64", "0"], "--hidden-sizes must be one or more positive integers"),
     (["--tau", "0"], "--tau must be in (0, 1]"),
     (["--eval-only"], "--eval-only must be given with --model-path"),
+    (["--env-id", "foo:Bar-v0"], "foo:Bar-v0 names the module foo, which cannot be imported: install it."),
+    (
+        ["--env-id", "FrozenLake-v1"],
+        "FrozenLake-v1 has the observation space Discrete(16); this MLP takes vectors, a Box of one dimension.",
+    ),
+    (["--env-id", "Blackjack-v1"], "Tuple(Discrete(32), Discrete(11), Discrete(2)); this MLP takes vectors"),
     (["--model-path", "m.pt"], "--model-path must be given with --eval-only, which evaluates it, got 'm.pt'."),
     (["--eval-only", "--model-path", "nope.pt"], "--model-path nope.pt does not exist"),
 ]

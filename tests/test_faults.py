@@ -258,4 +258,5 @@ def test_a_full_disk_under_tensorboard_or_the_saved_model_gets_one_sentence(smal
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
         (line,) = proc.stderr.strip().splitlines()
         assert line.startswith(f"dqn.py: error: could not write {what}") and "No space left on device" in line
+        assert line.endswith("no checkpoint of this run exists.")  # --checkpoint-frequency 0: nothing to resume
         assert not list(disk.glob("runs/*/*.tmp")) and not list(disk.glob("runs/*/*.pt"))

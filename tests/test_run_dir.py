@@ -54,11 +54,13 @@ def test_a_resume_continues_in_the_directory_it_is_given(tmp_path):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     proc = run_script("dqn.py", "--resume", "../first/runs/renamed", "--total-timesteps", "4000", cwd=elsewhere)
-    assert "resumed at step 3,000" in proc.stdout
+    assert "resumed at step 3,000: tensorboard --logdir ../first/runs" in proc.stdout  # the folder that holds it
     assert os.listdir(elsewhere) == [] and os.listdir(tmp_path / "first" / "runs") == ["renamed"]
     assert step_of(renamed) == 4000
     assert [s for s, _ in scalars(str(renamed))["charts/SPS"]] == list(range(100, 4001, 100))  # one step axis
     assert "run_name" not in torch.load(renamed / "checkpoint.pt", weights_only=True)  # nothing ties it to a path
+    proc = run_script("dqn.py", "--resume", "renamed", "--total-timesteps", "4100", cwd=tmp_path / "first" / "runs")
+    assert "resumed at step 4,000: tensorboard --logdir .\n" in proc.stdout  # from inside its parent
 
 
 def test_a_run_is_trained_by_one_process_at_a_time(tmp_path):
