@@ -380,7 +380,7 @@ def main(args: Args):
     replay_buffer = ReplayBuffer(args.buffer_size, obs_space.shape, device)
     check_memory(replay_buffer, args.buffer_size)  # refused now if this machine cannot hold it
     run_dir = run_dir_of(args.resume) if args.resume else new_run(args)
-    envs = make_envs(args, os.path.basename(run_dir), args.num_envs)
+    envs = make_envs(args, name_of(run_dir), args.num_envs)  # the run's videos go to videos/{its name}/
 
     # what a checkpoint saves with each one's state_dict and a resume loads back
     parts = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, replay_buffer=replay_buffer)
@@ -455,8 +455,10 @@ import time
 from collections import deque
 from dataclasses import asdict, fields
 
-import cv2
+import av
 from torch.utils.tensorboard import SummaryWriter
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # frames are drawn off screen: no display, and no SDL warnings
 
 with open(__file__, encoding="utf-8") as source:  # part 1's text identifies the code that wrote a checkpoint
     PART1 = hashlib.sha256(source.read().split("\n# " + "=" * 64 + " part 2")[0].encode()).hexdigest()[:16]
@@ -722,8 +724,9 @@ class Run:
         for sig, handler in self.previous.items():
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: not set from Python
         self.lock.close()
-        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):  # TensorBoard's writes
-            require(False, f"could not write the TensorBoard log ({error.strerror}): {intact(self.run_dir)}.")
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):  # TensorBoard's, a video's
+            what = error.filename or "the TensorBoard log"
+            require(False, f"could not write {what} ({error.strerror}): {intact(self.run_dir)}.")
 
     def handle(self, signum, frame):
         name = signal.Signals(signum).name
@@ -782,6 +785,12 @@ def new_run(args: Args) -> str:
     require(False, f"runs/{name} and 998 suffixed directories exist already: clean up runs/.")
 
 
+def name_of(run_dir: str) -> str:
+    """The run's name: its path under runs/ (`ALE/Pong-v5__...` for an ALE id), or its folder's name elsewhere."""
+    name = os.path.relpath(run_dir, "runs")
+    return os.path.basename(os.path.abspath(run_dir)) if name.startswith("..") else name
+
+
 def run_dir_of(resume: str) -> str:
     """--resume's run directory: the one given, or the one that holds the checkpoint given, wherever it is."""
     if os.path.isdir(resume):
@@ -823,7 +832,7 @@ class Logger:
                 entity=self.args.wandb_entity,
                 sync_tensorboard=True,
                 config=asdict(self.args),
-                name=os.path.basename(self.run_dir),
+                name=name_of(self.run_dir),
                 save_code=True,
                 id=self.wandb_id,  # None: a new run; a resumed run's: that run, continued
                 resume="allow",
@@ -888,7 +897,7 @@ class Logger:
         """Every `eval_frequency` steps and at the last step: the means under eval/, and the best model saved."""
         if not due(self.args, global_step, self.args.eval_frequency):
             return
-        _, means = evaluate(q_network, self.args, os.path.basename(self.run_dir))
+        _, means = evaluate(q_network, self.args, name_of(self.run_dir))
         for tag, value in means.items():
             self.writer.add_scalar(f"eval/{tag}", value, global_step)
         if means["episodic_return"] > self.best["value"]:
@@ -918,7 +927,7 @@ def save_model(q_network, run, global_step: int):
     run is complete once the model of its last step is written: stopped before, its resume does both."""
     args = run.args
     if not args.eval_frequency:
-        returns, _ = evaluate(q_network, args, os.path.basename(run.run_dir))
+        returns, _ = evaluate(q_network, args, name_of(run.run_dir))
         for idx, episodic_return in enumerate(returns):
             run.logger.writer.add_scalar("eval/episodic_return", episodic_return, idx)
     path = os.path.join(run.run_dir, f"{args.exp_name}.pt")
@@ -927,13 +936,14 @@ def save_model(q_network, run, global_step: int):
 
 
 class VideoRecorder(gym.Wrapper):
-    """Episodes 0, 1, 8, 27, ..., 1000, 2000, ... to MP4 files with OpenCV, as RecordVideo does with moviepy."""
+    """Episodes 0, 1, 8, 27, ..., 1000, 2000, ... to H.264 MP4 files, which browsers and W&B play: PyAV streams each
+    frame to the file (gymnasium's RecordVideo holds an episode's frames in memory). With --track, W&B gets each."""
 
     def __init__(self, env, folder: str):
         super().__init__(env)
         self.folder = folder
         self.video_episode = -1  # the episode being played
-        self.video = None
+        self.video = None  # the file being written, while an episode is recorded
 
     def reset(self, **kwargs):
         result = self.env.reset(**kwargs)
@@ -942,10 +952,13 @@ class VideoRecorder(gym.Wrapper):
         k = self.video_episode
         if k < 1000 and round(k ** (1 / 3)) ** 3 == k or k % 1000 == 0:
             os.makedirs(self.folder, exist_ok=True)
-            path = os.path.join(self.folder, f"episode-{k}.mp4")
-            fps = self.env.metadata.get("render_fps") or 30
+            self.path = os.path.join(self.folder, f"episode-{k}.mp4")
+            self.video = av.open(self.path, "w")
+            self.stream = self.video.add_stream("libx264", rate=self.env.metadata.get("render_fps") or 30)
             height, width = self.env.render().shape[:2]
-            self.video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+            self.stream.width = width + width % 2  # H.264 takes even sizes: an odd one gets a black column
+            self.stream.height = height + height % 2
+            self.stream.pix_fmt = "yuv420p"  # the one that every player decodes
         return self.record(result)
 
     def step(self, action):
@@ -953,13 +966,21 @@ class VideoRecorder(gym.Wrapper):
 
     def record(self, result):
         if self.video is not None:
-            self.video.write(self.env.render()[..., ::-1])  # OpenCV takes BGR
+            frame = self.env.render()
+            frame = np.pad(
+                frame, ((0, self.stream.height - len(frame)), (0, self.stream.width - len(frame[0])), (0, 0))
+            )
+            self.video.mux(self.stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
         return result
 
     def close_video(self):
         if self.video is not None:
-            self.video.release()
+            self.video.mux(self.stream.encode())  # the frames the encoder still holds
+            self.video.close()
             self.video = None
+            wandb = sys.modules.get("wandb")
+            if wandb is not None and wandb.run is not None:  # --track: the run's videos are in W&B too
+                wandb.log({"videos": wandb.Video(self.path, format="mp4")}, commit=False)
 
     def close(self):
         self.close_video()

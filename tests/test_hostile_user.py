@@ -152,3 +152,59 @@ def test_every_help_line_is_a_whole_sentence_that_says_what_the_flag_does(script
         if f"--{flag}, --no-{flag}" in text and "(default: True)" in text.split(f"--no-{flag}")[1][:250]:
             assert f"--no-{flag}:" in text.split(f"--no-{flag}")[1][:250], flag
     assert "every flag is the run's unless typed" in text
+
+
+def frames_of(path: str) -> tuple[str, int]:
+    """The codec of an MP4 file (its FourCC) and the frames OpenCV decodes from it."""
+    import cv2
+
+    capture = cv2.VideoCapture(path)
+    fourcc = int(capture.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").decode()
+    count = 0
+    while capture.read()[0]:
+        count += 1
+    return fourcc, count
+
+
+@pytest.mark.slow
+def test_videos_are_h264_quietly_mirror_the_run_and_reach_wandb(tmp_path):
+    """H.264 (what browsers and W&B play), no SDL noise, videos/ laid out as runs/ (ALE ids nest), and with --track
+    each finished video in the W&B run."""
+    pytest.importorskip("wandb")
+    env = dict(os.environ, WANDB_MODE="offline", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, os.path.join(ROOT, "dqn.py"), "--no-cuda", "--capture-video", "--track", *SHORT]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "XDG_RUNTIME_DIR" not in proc.stderr and "error" not in proc.stderr, proc.stderr
+    (run_dir,) = run_dirs(tmp_path)
+    videos = sorted((tmp_path / "videos" / os.path.basename(run_dir)).glob("*.mp4"))
+    assert videos and all(frames_of(str(v))[0] in ("h264", "avc1") and frames_of(str(v))[1] > 5 for v in videos)
+    logged = list(tmp_path.glob("wandb/offline-run-*/files/media/videos/*.mp4"))
+    assert len(logged) == len(videos)  # each one, the episode that the run's end cut short too
+    proc = run_script(
+        "dqn_atari.py", "--env-id", "ALE/Pong-v5", "--capture-video", *SHORT[:4], "--buffer-size", "1000", cwd=tmp_path
+    )
+    (atari,) = (tmp_path / "runs" / "ALE").iterdir()  # an ALE id nests the run, and its videos alike
+    name = os.path.relpath(atari, tmp_path / "runs")
+    assert name.startswith("ALE/Pong-v5__") and frames_of(str(tmp_path / "videos" / name / "episode-0.mp4"))[1] > 100
+
+
+@pytest.mark.slow
+def test_a_full_disk_under_the_videos_is_one_sentence(tmp_path):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16k", "tmpfs", str(videos)], capture_output=True).returncode:
+        pytest.skip("a small tmpfs needs root to mount (CI runs as root)")
+    try:
+        flags = ["--total-timesteps", "3000", "--learning-starts", "500", "--batch-size", "32", "--capture-video"]
+        proc = run_script("dqn.py", *flags, "--checkpoint-frequency", "1000", cwd=tmp_path, check=False)
+    finally:
+        subprocess.run(["umount", "-l", str(videos)])
+    (run_dir,) = run_dirs(tmp_path)
+    line = last_line(proc)
+    assert re.fullmatch(
+        r"dqn.py: error: could not write videos/\S+/episode-\d+\.mp4 \(No space left on device\): .*", line
+    )
+    step = (
+        torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["global_step"] if "intact" in line else 0
+    )
+    assert line.endswith("no checkpoint of this run exists.") or f"the checkpoint of step {step:,} is intact" in line
