@@ -740,7 +740,7 @@ class Run:
         """Everything a resume needs to go on exactly where this step left off (but a network that diverged)."""
         for part in self.parts.values():
             if isinstance(part, nn.Module) and not all(torch.isfinite(p).all() for p in part.parameters()):
-                diverged(self.args, global_step, "the network's weights", "nan or inf", self.run_dir)
+                diverged(self.logger, global_step, "the network's weights", "nan or inf")
         keep = self.args.checkpoint_buffer  # the memory's arrays share their memory with the tensors: no copy
         state = {
             name: part.state_dict() for name, part in self.parts.items() if keep or not isinstance(part, ReplayBuffer)
@@ -866,7 +866,7 @@ class Logger:
             td_loss = loss.item()
             q_mean = q_values.mean().item()
             if not math.isfinite(td_loss + q_mean):  # diverged: stopped, the last checkpoint kept
-                diverged(self.args, global_step, "the TD loss and mean Q-value", f"{td_loss}, {q_mean}", self.run_dir)
+                diverged(self, global_step, "the TD loss and mean Q-value", f"{td_loss}, {q_mean}")
             self.writer.add_scalar("losses/td_loss", td_loss, global_step)
             self.writer.add_scalar("losses/q_values", q_mean, global_step)
         total = self.args.total_timesteps
@@ -912,10 +912,11 @@ class Logger:
             self.wandb.finish()
 
 
-def diverged(args: Args, global_step: int, what: str, value: str, run_dir: str):
-    """Stops a run whose learning diverged, with the flag to lower."""
-    lower = f"lower --learning-rate ({args.learning_rate:g})"
-    require(False, f"{what} at step {global_step:,} are {value}: the run diverged; {lower}; {intact(run_dir)}.")
+def diverged(logger, global_step: int, what: str, value: str):
+    """Stops a run whose learning diverged, its logs written out, with the flag to lower."""
+    logger.close()
+    lower = f"lower --learning-rate ({logger.args.learning_rate:g})"
+    require(False, f"{what} at step {global_step:,} are {value}: the run diverged; {lower}; {intact(logger.run_dir)}.")
 
 
 def model_of(q_network, args: Args, global_step: int) -> dict:
