@@ -715,7 +715,6 @@ class Run:
         self.lock = take_lock(self.run_dir)
         if os.path.exists(os.path.join(self.run_dir, "checkpoint.pt.tmp")):  # a write that was killed
             os.remove(os.path.join(self.run_dir, "checkpoint.pt.tmp"))
-        self.saved_step = checkpoint_step(self.run_dir)  # the step of the checkpoint on disk (None: none)
         self.previous = {sig: signal.signal(sig, self.handle) for sig in self.SIGNALS}
         return self
 
@@ -752,18 +751,18 @@ class Run:
         if torch.cuda.is_available():
             state["cuda_rng"] = torch.cuda.get_rng_state_all()
         write(os.path.join(self.run_dir, "checkpoint.pt"), state, f"the checkpoint of step {global_step:,}")
-        self.saved_step = global_step
 
     def close(self, global_step: int):
         """Closes the logs. After a signal: a checkpoint of this step if there is none yet, the command that resumes
         the run, and the signal's exit status; else the command that extends the run."""
         self.logger.close()
-        if self.signum and self.saved_step != global_step:
+        saved = checkpoint_step(self.run_dir) == global_step
+        if self.signum and not saved:
             self.checkpoint(global_step)
         if self.signum:
             show(f"checkpoint written at step {global_step:,}; resume with: {command(self.run_dir)}")
             raise SystemExit(128 + self.signum)
-        if self.saved_step == global_step:
+        if saved:
             extend = command(self.run_dir, 2 * global_step)
             show(f"checkpoint of step {global_step:,} in {self.run_dir}; extend the run with: {extend}")
 
