@@ -142,12 +142,15 @@ def test_without_a_terminal_the_progress_line_comes_every_10_percent_or_5_minute
 
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_polyak.py", "dqn_atari.py"])
-def test_every_help_line_is_a_whole_sentence_that_says_what_the_flag_does(script):
+def test_every_help_line_is_a_whole_sentence_that_says_what_the_flag_does(script, capsys):
     """No "if toggled" (backwards on a flag that is on by default); the flags on by default say what --no- does;
     --resume says what it keeps."""
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, script), "--help"], capture_output=True, text=True)
-    text = " ".join(proc.stdout.replace("│", " ").split())
-    assert proc.returncode == 0 and "if toggled" not in text and "in the run's (default" not in text
+    import importlib
+
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(script[:-3]).parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert exit_info.value.code == 0 and "if toggled" not in text and "in the run's (default" not in text
     for flag in ("torch-deterministic", "cuda", "checkpoint-buffer"):
         if f"--{flag}, --no-{flag}" in text and "(default: True)" in text.split(f"--no-{flag}")[1][:250]:
             assert f"--no-{flag}:" in text.split(f"--no-{flag}")[1][:250], flag
