@@ -745,7 +745,9 @@ def write(path: str, state: dict, what: str):
             raise
         if os.path.exists(f"{path}.tmp"):
             os.remove(f"{path}.tmp")
-        require(False, f"could not write {what} to {path} ({cause.strerror}): {intact(os.path.dirname(path))}.")
+        require(
+            False, f"could not write {what} to {path} ({cause.strerror}): make room; {intact(os.path.dirname(path))}."
+        )
 
 
 def intact(run_dir: str) -> str:
@@ -753,7 +755,7 @@ def intact(run_dir: str) -> str:
     step = checkpoint_step(run_dir)
     if step is None:
         return "no checkpoint of this run exists"
-    return f"the checkpoint of step {step:,} is intact; make room, then resume with: {command(run_dir)}"
+    return f"the checkpoint of step {step:,} is intact; resume with: {command(run_dir)}"
 
 
 def writable(path: str) -> bool:
@@ -813,7 +815,7 @@ class Run:
         self.lock.close()
         if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):  # TensorBoard's, a video's
             what = error.filename or "the TensorBoard log"
-            require(False, f"could not write {what} ({error.strerror}): {intact(self.run_dir)}.")
+            require(False, f"could not write {what} ({error.strerror}): make room; {intact(self.run_dir)}.")
 
     def handle(self, signum, frame):
         name = signal.Signals(signum).name

@@ -233,7 +233,7 @@ def test_a_full_disk_gets_one_sentence_and_leaves_no_partial_file(script, which,
     else:  # the first checkpoint stayed whole, and the sentence says which step it holds
         step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True)["global_step"]
         resume = f"python {os.path.join(ROOT, script)} --resume runs/{os.path.basename(run_dir)}"
-        assert f"the checkpoint of step {step:,} is intact; make room, then resume with: {resume}" in lines[0]
+        assert f"make room; the checkpoint of step {step:,} is intact; resume with: {resume}" in lines[0]
 
 
 @pytest.mark.slow

@@ -105,7 +105,7 @@ def test_a_diverging_run_stops_with_one_sentence_and_keeps_the_last_finite_check
     line = last_line(proc)
     assert re.fullmatch(
         r"dqn.py: error: the TD loss and mean Q-value at step 600 are \S+, \S+: the run diverged; lower "
-        r"--learning-rate \(1e\+30\); the checkpoint of step 300 is intact; make room, then resume with: "
+        r"--learning-rate \(1e\+30\); the checkpoint of step 300 is intact; resume with: "
         rf"python {re.escape(os.path.join(ROOT, 'dqn.py'))} --resume {re.escape(run)}\.",
         line,
     ), line

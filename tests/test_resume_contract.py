@@ -199,7 +199,10 @@ def test_an_interrupt_during_the_final_evaluation(tmp_path, monkeypatch, capsys)
             assert "model saved to" in out and torch.load(model, weights_only=True)["global_step"] == 500
             assert len(scalars(run_dir)["eval/episodic_return"]) == 500
         else:
-            resume = re.search(r"is intact: resume with (.*)$", out, re.MULTILINE)[1]
+            assert (
+                "SIGINT again: quitting at once, without a checkpoint of this step; the checkpoint of step 500" in out
+            )
+            resume = re.search(r"is intact; resume with: (.*)$", out, re.MULTILINE)[1]
             assert resume.endswith(f"--resume {os.path.join('runs', os.path.basename(run_dir))}")
             assert not os.path.exists(model)
             capsys.readouterr()
