@@ -120,6 +120,7 @@ def test_the_suggested_buffer_size_can_be_pasted(script, tmp_path, monkeypatch):
     assert int(suggested) * per_entry + 1e9 <= available
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", RUNNING)
 def test_a_memory_larger_than_the_machine_is_one_sentence(script, tmp_path):
     """More than NumPy can even reserve (a MemoryError where the kernel refuses it), or more than is available."""

@@ -35,6 +35,7 @@ def test_a_closed_output_trains_and_checkpoints(tmp_path):
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["global_step"] == 300
 
 
+@pytest.mark.slow
 def test_track_without_a_wandb_login_is_one_sentence_before_anything_is_made(tmp_path):
     pytest.importorskip("wandb")
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
