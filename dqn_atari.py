@@ -1002,10 +1002,14 @@ class Logger:
 
 
 def diverged(logger, global_step: int, what: str, value: str):
-    """Stops a run whose learning diverged, its logs written out, with the flag to lower."""
+    """Stops a run whose learning diverged, its logs written out, with the flag to lower (a resume keeps it)."""
     logger.close()
-    lower = f"lower --learning-rate ({logger.args.learning_rate:g})"
-    require(False, f"{what} at step {global_step:,} are {value}: the run diverged; {lower}; {intact(logger.run_dir)}.")
+    step = checkpoint_step(logger.run_dir)
+    kept = "no checkpoint of it was written"
+    if step is not None:
+        kept = f"its checkpoint of step {step:,}, the last with finite weights, is kept"
+    lower = f"start a new run with a lower --learning-rate (this one's: {logger.args.learning_rate:g})"
+    require(False, f"{what} at step {global_step:,} are {value}: the run diverged; {lower}; {kept}.")
 
 
 def model_of(q_network, args: Args, global_step: int) -> dict:

@@ -105,11 +105,12 @@ def test_a_diverging_run_stops_with_one_sentence_and_keeps_the_last_finite_check
     run = os.path.join("runs", os.path.basename(run_dir))
     line = last_line(proc)
     assert re.fullmatch(
-        r"dqn.py: error: the TD loss and mean Q-value at step 600 are \S+, \S+: the run diverged; lower "
-        r"--learning-rate \(1e\+30\); the checkpoint of step 300 is intact; resume with: "
-        rf"python {re.escape(os.path.join(ROOT, 'dqn.py'))} --resume {re.escape(run)}\.",
+        r"dqn.py: error: the TD loss and mean Q-value at step 600 are \S+, \S+: the run diverged; start a new run "
+        r"with a lower --learning-rate \(this one's: 1e\+30\); its checkpoint of step 300, the last with finite "
+        r"weights, is kept\.",
         line,
     ), line
+    assert run.startswith("runs")
     saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
     assert saved["global_step"] == 300 and all(torch.isfinite(v).all() for v in saved["q_network"].values())
 
