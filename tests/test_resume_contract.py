@@ -159,7 +159,9 @@ def test_a_resume_keeps_the_runs_flags_and_a_copy_of_the_script_resumes_it(tmp_p
     assert "the checkpoint holds no replay memory" in proc.stdout  # --no-checkpoint-buffer, kept
     after = {f: os.stat(videos / f).st_mtime_ns for f in os.listdir(videos)}
     assert all(after[f] == t for f, t in before.items() if f != playing), "a resumed run overwrote an older video"
-    assert len(after) > len(before)  # and went on recording
+    resumed = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["first_env_episodes"]
+    assert resumed > saved["first_env_episodes"]  # counted on, so that a video's number is its episode's
+    assert all(int(f[len("episode-") : -len(".mp4")]) >= saved["first_env_episodes"] for f in set(after) - set(before))
     model = os.path.join(run_dir, "dqn.pt")
     proc = run_script("dqn.py", "--resume", model, cwd=tmp_path, check=False)
     assert proc.returncode == 1 and proc.stderr.strip() == (
